@@ -1,0 +1,433 @@
+"""Hand-written actor-critic networks for A2CER: layers, distributions, the A2C loss and RMSProp.
+
+Everything here is plain NumPy with manual backpropagation, so every gradient of the paper's
+Algorithm 1 can be read line by line (and every one is checked against finite differences in
+``tests/test_nets.py``). The layers follow the CS231n convention: ``forward(x) -> out`` keeps a cache,
+``backward(dout) -> dx`` fills ``grads``, a dict keyed like ``params``. Gradients are written in place
+into preallocated arrays, so a model's ``params`` and ``grads`` dicts hold the same array objects for
+its whole life and the optimizer can update them in place.
+
+Example:
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> model = ActorCritic(obs_dim=4, action_kind="discrete", action_dim=2, rng=rng)
+    >>> logits, values = model.forward(np.zeros((3, 4)))
+    >>> logits.shape, values.shape
+    ((3, 2), (3,))
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+def orthogonal(shape: tuple[int, int], gain: float, rng: np.random.Generator) -> np.ndarray:
+    """An orthogonal matrix of ``shape`` scaled by ``gain`` (Saxe et al. 2014, as in OpenAI baselines)."""
+    a = rng.standard_normal(shape)
+    u, _, vt = np.linalg.svd(a, full_matrices=False)
+    q = u if u.shape == shape else vt
+    return gain * q
+
+
+class Linear:
+    """Affine layer ``out = x @ W + b``. x: (B, n_in) -> out: (B, n_out); W: (n_in, n_out), b: (n_out,)."""
+
+    def __init__(self, n_in: int, n_out: int, gain: float, rng: np.random.Generator, dtype=np.float64):
+        self.params = {
+            "W": orthogonal((n_in, n_out), gain, rng).astype(dtype),
+            "b": np.zeros(n_out, dtype=dtype),
+        }
+        self.grads = {k: np.zeros_like(v) for k, v in self.params.items()}
+        self.x: np.ndarray | None = None
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        self.x = x
+        return x @ self.params["W"] + self.params["b"]
+
+    def backward(self, dout: np.ndarray) -> np.ndarray:
+        np.matmul(self.x.T, dout, out=self.grads["W"])  # (n_in, n_out)
+        np.sum(dout, axis=0, out=self.grads["b"])  # (n_out,)
+        return dout @ self.params["W"].T  # (B, n_in)
+
+
+class Tanh:
+    """Elementwise ``tanh``; backward uses ``1 - out^2``. Shapes are kept."""
+
+    params: dict = {}
+    grads: dict = {}
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        self.out = np.tanh(x)
+        return self.out
+
+    def backward(self, dout: np.ndarray) -> np.ndarray:
+        return dout * (1.0 - self.out * self.out)
+
+
+class ReLU:
+    """Elementwise ``max(0, x)``; the gradient at 0 is taken as 0. Shapes are kept."""
+
+    params: dict = {}
+    grads: dict = {}
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        self.mask = x > 0
+        return x * self.mask
+
+    def backward(self, dout: np.ndarray) -> np.ndarray:
+        return dout * self.mask
+
+
+ACTIVATIONS = {"tanh": Tanh, "relu": ReLU}
+
+
+class MLP:
+    """Linear layers of ``sizes`` with an activation after each one but the last (unless ``final_act``).
+
+    ``sizes = [n_in, h1, ..., n_out]``; x: (B, n_in) -> out: (B, n_out). Parameters are keyed
+    ``"<i>.W"``, ``"<i>.b"`` with ``i`` the index of the linear layer.
+    """
+
+    def __init__(
+        self,
+        sizes: list[int],
+        rng: np.random.Generator,
+        activation: str = "tanh",
+        gains: list[float] | None = None,
+        final_act: bool = False,
+        dtype=np.float64,
+    ):
+        gains = gains or [np.sqrt(2.0)] * (len(sizes) - 1)
+        self.layers: list = []
+        self.params: dict[str, np.ndarray] = {}
+        self.grads: dict[str, np.ndarray] = {}
+        for i, (n_in, n_out, gain) in enumerate(zip(sizes[:-1], sizes[1:], gains, strict=True)):
+            linear = Linear(n_in, n_out, gain, rng, dtype)
+            self.layers.append(linear)
+            for k in linear.params:
+                self.params[f"{i}.{k}"] = linear.params[k]
+                self.grads[f"{i}.{k}"] = linear.grads[k]
+            if final_act or i < len(sizes) - 2:
+                self.layers.append(ACTIVATIONS[activation]())
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        for layer in self.layers:
+            x = layer.forward(x)
+        return x
+
+    def backward(self, dout: np.ndarray) -> np.ndarray:
+        for layer in reversed(self.layers):
+            dout = layer.backward(dout)
+        return dout
+
+
+# ----------------------------------------------------------------------------------------------
+# Action distributions. Each is built from the policy head's output for a batch of B states and
+# gives sample / log_prob / entropy / mode, plus the gradients of log_prob and entropy with respect
+# to the head's output (and, for the Gaussian, the log-std parameter).
+
+
+class Categorical:
+    """pi(a|s) = softmax(logits) over ``K`` discrete actions; logits: (B, K), actions: (B,) ints."""
+
+    def __init__(self, logits: np.ndarray):
+        z = logits - logits.max(axis=1, keepdims=True)  # stable log-softmax
+        self.logp_all = z - np.log(np.exp(z).sum(axis=1, keepdims=True))  # (B, K)
+        self.probs = np.exp(self.logp_all)  # (B, K)
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        """One action per row by inverting the CDF with a uniform draw from ``rng``. -> (B,) int64."""
+        u = rng.random((self.probs.shape[0], 1))
+        cdf = np.cumsum(self.probs, axis=1)
+        return np.minimum((cdf < u).sum(axis=1), self.probs.shape[1] - 1)
+
+    def mode(self) -> np.ndarray:
+        return self.probs.argmax(axis=1)
+
+    def log_prob(self, actions: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(self.logp_all, actions[:, None].astype(np.intp), axis=1)[:, 0]
+
+    def entropy(self) -> np.ndarray:
+        return -(self.probs * self.logp_all).sum(axis=1)
+
+    def log_prob_grad(self, actions: np.ndarray) -> np.ndarray:
+        """d log pi(a|s) / d logits = onehot(a) - p. -> (B, K)."""
+        g = -self.probs
+        g[np.arange(len(actions)), actions.astype(np.intp)] += 1.0
+        return g
+
+    def entropy_grad(self) -> np.ndarray:
+        """dH / d logits_k = -p_k (log p_k + H). -> (B, K)."""
+        return -self.probs * (self.logp_all + self.entropy()[:, None])
+
+
+class DiagGaussian:
+    """pi(a|s) = N(mean, diag(exp(log_std))^2); mean: (B, D), log_std: (D,) shared by all states."""
+
+    def __init__(self, mean: np.ndarray, log_std: np.ndarray):
+        self.mean = mean
+        self.log_std = log_std
+        self.std = np.exp(log_std)
+
+    def sample(self, rng: np.random.Generator) -> np.ndarray:
+        return self.mean + self.std * rng.standard_normal(self.mean.shape)
+
+    def mode(self) -> np.ndarray:
+        return self.mean
+
+    def log_prob(self, actions: np.ndarray) -> np.ndarray:
+        z = (actions - self.mean) / self.std
+        return -0.5 * (z * z).sum(axis=1) - self.log_std.sum() - 0.5 * self.mean.shape[1] * LOG_2PI
+
+    def entropy(self) -> np.ndarray:
+        h = self.log_std.sum() + 0.5 * self.mean.shape[1] * (1.0 + LOG_2PI)
+        return np.full(self.mean.shape[0], h, dtype=self.mean.dtype)
+
+    def log_prob_grad(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(d log pi / d mean, d log pi / d log_std), both (B, D): ((a-mu)/s^2, ((a-mu)/s)^2 - 1)."""
+        z = (actions - self.mean) / self.std
+        return z / self.std, z * z - 1.0
+
+    def entropy_grad(self) -> tuple[np.ndarray, np.ndarray]:
+        """(dH / d mean, dH / d log_std), both (B, D): (0, 1)."""
+        return np.zeros_like(self.mean), np.ones_like(self.mean)
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+class ActorCritic:
+    """Observations -> MLP trunk(s) -> a policy head and a value head.
+
+    ``arch="shared"``: one trunk feeds both heads (A2C as the paper's Sec. II describes it);
+    ``arch="separate"``: a policy trunk and a value trunk (the MLP default of Stable-Baselines3).
+    The policy head gives logits (``action_kind="discrete"``) or the Gaussian mean (``"continuous"``,
+    with a state-independent ``log_std`` parameter initialised to ``log_std_init``). Heads use
+    orthogonal init with gain 0.01 (policy) and 1.0 (value), hidden layers sqrt(2), as in baselines.
+
+    obs: (B, obs_dim) -> head: (B, action_dim), values: (B,)
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_kind: Literal["discrete", "continuous"],
+        action_dim: int,
+        rng: np.random.Generator,
+        hidden: tuple[int, ...] = (64, 64),
+        arch: Literal["shared", "separate"] = "separate",
+        activation: str = "tanh",
+        log_std_init: float = 0.0,
+        dtype=np.float64,
+    ):
+        if arch not in ("shared", "separate"):
+            raise ValueError(f"arch must be 'shared' or 'separate', got {arch!r}")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+        self.action_kind = action_kind
+        self.arch = arch
+        self.dtype = np.dtype(dtype)
+        trunk = [obs_dim, *hidden]
+        feat = trunk[-1]
+
+        def make_trunk():
+            return MLP(trunk, rng, activation, final_act=True, dtype=dtype)
+
+        self.pi_trunk = make_trunk()
+        self.v_trunk = self.pi_trunk if arch == "shared" else make_trunk()
+        self.pi_head = Linear(feat, action_dim, 0.01, rng, dtype)
+        self.v_head = Linear(feat, 1, 1.0, rng, dtype)
+
+        parts = {"pi_head": self.pi_head, "v_head": self.v_head}
+        if arch == "shared":
+            parts["trunk"] = self.pi_trunk
+        else:
+            parts.update(pi_trunk=self.pi_trunk, v_trunk=self.v_trunk)
+        self.params: dict[str, np.ndarray] = {}
+        self.grads: dict[str, np.ndarray] = {}
+        for name, part in parts.items():
+            for k in part.params:
+                self.params[f"{name}.{k}"] = part.params[k]
+                self.grads[f"{name}.{k}"] = part.grads[k]
+        if action_kind == "continuous":
+            self.params["log_std"] = np.full(action_dim, log_std_init, dtype=dtype)
+            self.grads["log_std"] = np.zeros(action_dim, dtype=dtype)
+
+    def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """obs: (B, obs_dim) -> (policy head output (B, action_dim), values (B,)); keeps caches."""
+        obs = np.asarray(obs, dtype=self.dtype)
+        h_pi = self.pi_trunk.forward(obs)
+        h_v = h_pi if self.arch == "shared" else self.v_trunk.forward(obs)
+        return self.pi_head.forward(h_pi), self.v_head.forward(h_v)[:, 0]
+
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        """V(s) alone, for bootstrapping: obs (B, obs_dim) -> (B,). Overwrites the forward cache."""
+        obs = np.asarray(obs, dtype=self.dtype)
+        return self.v_head.forward(self.v_trunk.forward(obs))[:, 0]
+
+    def dist(self, head: np.ndarray) -> Categorical | DiagGaussian:
+        """The action distribution for a policy-head output (B, action_dim)."""
+        if self.action_kind == "discrete":
+            return Categorical(head)
+        return DiagGaussian(head, self.params["log_std"])
+
+    def backward(self, d_head: np.ndarray, d_values: np.ndarray, d_log_std: np.ndarray | None = None):
+        """Fill ``self.grads`` from dL/d(head output) (B, action_dim), dL/dV (B,), dL/d log_std (D,)."""
+        d_h_pi = self.pi_head.backward(d_head)
+        d_h_v = self.v_head.backward(d_values[:, None])
+        if self.arch == "shared":
+            self.pi_trunk.backward(d_h_pi + d_h_v)
+        else:
+            self.pi_trunk.backward(d_h_pi)
+            self.v_trunk.backward(d_h_v)
+        if d_log_std is not None:
+            self.grads["log_std"][...] = d_log_std
+
+
+@dataclass
+class LossInfo:
+    """The A2C loss of one batch and its parts (all floats, means over the batch)."""
+
+    loss: float
+    policy_loss: float
+    value_loss: float
+    entropy: float
+
+
+def a2c_loss(
+    model: ActorCritic,
+    obs: np.ndarray,
+    actions: np.ndarray,
+    returns: np.ndarray,
+    advantages: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+    vf_coef: float = 0.5,
+    ent_coef: float = 0.01,
+) -> LossInfo:
+    """Algorithm 1's loss over a batch of B samples; fills ``model.grads`` with its gradient.
+
+    L = -mean(w * A * log pi(a|s)) + vf_coef * mean((R - V(s))^2) - ent_coef * mean(H(pi(.|s)))
+
+    The first term is the policy gradient ``d theta += grad log pi(a_i|s_i) (R - V(s_i))``, the
+    second the value gradient ``d theta_v += d (R - V(s_i))^2 / d theta_v`` (Algorithm 1's two
+    "Accumulate gradients" lines), the third the usual A3C/A2C entropy bonus. The advantage ``A`` is a
+    constant: when ``advantages`` is None it is ``R - V(s)`` from this forward pass, with no gradient
+    through it. ``weights`` (B,) default to 1 (on-policy); V-trace passes truncated importance weights.
+
+    obs: (B, obs_dim), actions: (B,) or (B, D), returns / advantages / weights: (B,).
+    """
+    head, values = model.forward(obs)
+    dist = model.dist(head)
+    if advantages is None:
+        advantages = returns - values
+    w_adv = advantages if weights is None else weights * advantages
+    logp = dist.log_prob(actions)
+    entropy = dist.entropy()
+    err = returns - values
+    policy_loss = -np.mean(w_adv * logp)
+    value_loss = np.mean(err * err)
+    mean_entropy = np.mean(entropy)
+    loss = policy_loss + vf_coef * value_loss - ent_coef * mean_entropy
+
+    n = len(returns)
+    d_logp = -w_adv / n  # dL / d log pi, (B,)
+    d_values = -2.0 * vf_coef * err / n  # dL / dV, (B,)
+    d_ent = -ent_coef / n  # dL / dH, scalar
+    g_logp, g_ent = dist.log_prob_grad(actions), dist.entropy_grad()
+    if model.action_kind == "discrete":
+        model.backward(d_logp[:, None] * g_logp + d_ent * g_ent, d_values)
+    else:
+        d_mean = d_logp[:, None] * g_logp[0] + d_ent * g_ent[0]
+        d_log_std = (d_logp[:, None] * g_logp[1] + d_ent * g_ent[1]).sum(axis=0)
+        model.backward(d_mean, d_values, d_log_std)
+    return LossInfo(float(loss), float(policy_loss), float(value_loss), float(mean_entropy))
+
+
+def clip_grad_norm(grads: dict[str, np.ndarray], max_norm: float) -> float:
+    """Scale all gradients together so their global L2 norm is at most ``max_norm``; in place.
+
+    As ``torch.nn.utils.clip_grad_norm_``: the scale is ``max_norm / (norm + 1e-6)`` when below 1.
+    Returns the norm before clipping.
+    """
+    norm = float(np.sqrt(sum(float(np.vdot(g, g)) for g in grads.values())))
+    scale = max_norm / (norm + 1e-6)
+    if scale < 1.0:
+        for g in grads.values():
+            g *= scale
+    return norm
+
+
+class RMSProp:
+    """RMSProp exactly as ``torch.optim.RMSprop`` computes it (not centered, no momentum):
+
+        v     <- alpha * v + (1 - alpha) * g^2
+        theta <- theta - lr * g / (sqrt(v) + eps)
+
+    with ``v`` starting at 0. TensorFlow's RMSProp (used by the original OpenAI baselines A2C) puts eps
+    inside the square root, ``sqrt(v + eps)``, which changes the very first steps. Defaults lr 7e-4,
+    alpha 0.99, eps 1e-5 are the A2C ones of OpenAI baselines and Stable-Baselines3.
+    """
+
+    def __init__(self, params: dict[str, np.ndarray], lr: float = 7e-4, alpha: float = 0.99, eps: float = 1e-5):
+        self.params = params
+        self.lr, self.alpha, self.eps = lr, alpha, eps
+        self.state = {k: np.zeros_like(p) for k, p in params.items()}
+
+    def step(self, grads: dict[str, np.ndarray]) -> None:
+        for k, p in self.params.items():
+            g, v = grads[k], self.state[k]
+            v *= self.alpha
+            v += (1.0 - self.alpha) * g * g
+            p -= self.lr * g / (np.sqrt(v) + self.eps)
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints: one .npz with the parameters ("param/<key>"), the optimizer state ("rmsprop/<key>")
+# and any extra arrays the caller passes (normalisation statistics, config), written atomically.
+
+
+def save_checkpoint(path: str, model: ActorCritic, opt: RMSProp, extra: dict[str, np.ndarray] | None = None) -> None:
+    """Write ``model`` and ``opt`` (and ``extra`` arrays) to ``path`` atomically: temp file, then rename."""
+    arrays = {f"param/{k}": v for k, v in model.params.items()}
+    arrays.update({f"rmsprop/{k}": v for k, v in opt.state.items()})
+    arrays.update(extra or {})
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str, model: ActorCritic, opt: RMSProp | None = None) -> dict[str, np.ndarray]:
+    """Load parameters (and optimizer state) from ``path`` in place; returns the other arrays.
+
+    Raises ValueError naming the key when a stored array is missing or has another shape, and
+    ValueError when the file is not a readable checkpoint.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from e
+    targets = [("param", model.params)] + ([("rmsprop", opt.state)] if opt is not None else [])
+    for prefix, dest in targets:
+        for k, v in dest.items():
+            stored = arrays.get(f"{prefix}/{k}")
+            if stored is None:
+                raise ValueError(f"{path} has no {prefix}/{k}: it was saved from another network")
+            if stored.shape != v.shape:
+                raise ValueError(
+                    f"{path}: {prefix}/{k} has shape {stored.shape} but this network needs {v.shape} "
+                    "(another env, --hidden or --arch?)"
+                )
+        for k, v in dest.items():
+            v[...] = arrays[f"{prefix}/{k}"]
+    return {k: v for k, v in arrays.items() if not k.startswith(("param/", "rmsprop/"))}

@@ -1,0 +1,278 @@
+"""nets.py: every backward pass against centered finite differences (float64), RMSProp, clipping, I/O."""
+
+import pathlib
+import re
+
+import numpy as np
+import pytest
+from fdcheck import assert_close, numeric_grad
+
+import nets
+
+LAYER_TOL = 1e-7
+LOSS_TOL = 1e-6
+SEEDS = [0, 1, 2]
+
+
+def random_shape(rng):
+    return int(rng.integers(1, 7)), int(rng.integers(1, 9)), int(rng.integers(1, 9))
+
+
+def check_layer(layer, x, rng, what):
+    """Check dx and every parameter gradient of ``layer`` on the scalar ``sum(out * G)``."""
+    out = layer.forward(x)
+    g_out = rng.standard_normal(out.shape)
+    dx = layer.backward(g_out)
+
+    def f():
+        return float(np.sum(layer.forward(x) * g_out))
+
+    assert_close(dx, numeric_grad(f, x), LAYER_TOL, f"{what} dx")
+    for k, p in layer.params.items():
+        layer.forward(x)
+        layer.backward(g_out)
+        analytic = layer.grads[k].copy()
+        assert_close(analytic, numeric_grad(f, p), LAYER_TOL, f"{what} d{k}")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_linear_gradients(seed):
+    rng = np.random.default_rng(seed)
+    b, n_in, n_out = random_shape(rng)
+    check_layer(nets.Linear(n_in, n_out, 1.3, rng), rng.standard_normal((b, n_in)), rng, "Linear")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("act", ["tanh", "relu"])
+def test_activation_gradients(seed, act):
+    rng = np.random.default_rng(seed)
+    b, n, _ = random_shape(rng)
+    x = rng.standard_normal((b, n))
+    x[np.abs(x) < 1e-3] = 0.5  # keep ReLU's kink out of the finite-difference stencil
+    check_layer(nets.ACTIVATIONS[act](), x, rng, act)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("act", ["tanh", "relu"])
+def test_mlp_gradients(seed, act):
+    rng = np.random.default_rng(seed)
+    b, n_in, n_out = random_shape(rng)
+    sizes = [n_in, int(rng.integers(2, 8)), int(rng.integers(2, 8)), n_out]
+    mlp = nets.MLP(sizes, rng, act)
+    for k, p in mlp.params.items():
+        if k.endswith(".b"):  # non-zero biases, so a row that ReLU zeroes does not sit on the next kink
+            p += rng.standard_normal(p.shape)
+    check_layer(mlp, rng.standard_normal((b, n_in)), rng, f"MLP {sizes}")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_categorical_gradients(seed):
+    rng = np.random.default_rng(seed)
+    b, k = int(rng.integers(1, 7)), int(rng.integers(2, 7))
+    logits = 2.0 * rng.standard_normal((b, k))
+    actions = rng.integers(0, k, b)
+    c = rng.standard_normal(b)  # weights so that every row's gradient is checked
+    d = nets.Categorical(logits)
+    np.testing.assert_allclose(d.probs.sum(axis=1), 1.0)
+    g_logp = c[:, None] * d.log_prob_grad(actions)
+    g_ent = c[:, None] * d.entropy_grad()
+    assert_close(
+        g_logp, numeric_grad(lambda: float(c @ nets.Categorical(logits).log_prob(actions)), logits), LAYER_TOL, "logp"
+    )
+    assert_close(g_ent, numeric_grad(lambda: float(c @ nets.Categorical(logits).entropy()), logits), LAYER_TOL, "H")
+
+
+def test_categorical_is_stable_and_samples_its_probabilities():
+    d = nets.Categorical(np.array([[1000.0, 0.0, -1000.0], [0.0, np.log(3.0), 0.0]]))
+    assert np.all(np.isfinite(d.logp_all[0, :2]))
+    np.testing.assert_allclose(d.probs[1], [0.2, 0.6, 0.2])
+    big = nets.Categorical(np.tile([[0.0, np.log(3.0), 0.0]], (20000, 1)))
+    freq = np.bincount(big.sample(np.random.default_rng(0)), minlength=3) / 20000
+    np.testing.assert_allclose(freq, [0.2, 0.6, 0.2], atol=0.015)  # about 5 standard errors
+    assert list(d.mode()) == [0, 1]
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_gaussian_gradients(seed):
+    rng = np.random.default_rng(seed)
+    b, dim = int(rng.integers(1, 7)), int(rng.integers(1, 5))
+    mean, log_std = rng.standard_normal((b, dim)), 0.5 * rng.standard_normal(dim)
+    actions = mean + np.exp(log_std) * rng.standard_normal((b, dim))
+    c = rng.standard_normal(b)
+    d = nets.DiagGaussian(mean, log_std)
+    (gm, gs), (hm, hs) = d.log_prob_grad(actions), d.entropy_grad()
+
+    def logp():
+        return float(c @ nets.DiagGaussian(mean, log_std).log_prob(actions))
+
+    def ent():
+        return float(c @ nets.DiagGaussian(mean, log_std).entropy())
+
+    assert_close(c[:, None] * gm, numeric_grad(logp, mean), LAYER_TOL, "logp d mean")
+    assert_close(c @ gs, numeric_grad(logp, log_std), LAYER_TOL, "logp d log_std")
+    assert_close(c[:, None] * hm, numeric_grad(ent, mean), LAYER_TOL, "H d mean")
+    assert_close(c @ hs, numeric_grad(ent, log_std), LAYER_TOL, "H d log_std")
+
+
+def test_gaussian_log_prob_matches_the_density():
+    mean, log_std, a = np.array([[0.5, -1.0]]), np.array([0.2, -0.3]), np.array([[1.0, 0.0]])
+    s = np.exp(log_std)
+    density = np.prod(np.exp(-0.5 * ((a - mean) / s) ** 2) / (s * np.sqrt(2 * np.pi)))
+    np.testing.assert_allclose(nets.DiagGaussian(mean, log_std).log_prob(a), np.log(density))
+    np.testing.assert_allclose(
+        nets.DiagGaussian(mean, log_std).entropy(), np.sum(0.5 * np.log(2 * np.pi * np.e * s**2))
+    )
+
+
+def make_batch(rng, kind, obs_dim, action_dim, b):
+    obs = rng.standard_normal((b, obs_dim))
+    if kind == "discrete":
+        actions = rng.integers(0, action_dim, b)
+    else:
+        actions = rng.standard_normal((b, action_dim))
+    return obs, actions, rng.standard_normal(b), rng.standard_normal(b), rng.uniform(0.2, 2.0, b)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("arch", ["shared", "separate"])
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_a2c_loss_gradients(seed, arch, kind, activation):
+    rng = np.random.default_rng(seed)
+    obs_dim, action_dim, b = int(rng.integers(1, 6)), int(rng.integers(2, 5)), int(rng.integers(2, 8))
+    model = nets.ActorCritic(
+        obs_dim, kind, action_dim, rng, hidden=(5, 4), arch=arch, activation=activation, log_std_init=0.3
+    )
+    for p in model.params.values():  # larger heads than the 0.01 init, so every term matters
+        p += 0.3 * rng.standard_normal(p.shape)
+    obs, actions, returns, adv, weights = make_batch(rng, kind, obs_dim, action_dim, b)
+    kw = dict(advantages=adv, weights=weights, vf_coef=0.7, ent_coef=0.05)
+    nets.a2c_loss(model, obs, actions, returns, **kw)
+    analytic = {k: g.copy() for k, g in model.grads.items()}
+    for k, p in model.params.items():
+        numeric = numeric_grad(lambda: nets.a2c_loss(model, obs, actions, returns, **kw).loss, p)
+        assert_close(analytic[k], numeric, LOSS_TOL, f"{arch}/{kind}/{activation} loss d{k}")
+
+
+def test_a2c_loss_parts_and_default_advantage():
+    rng = np.random.default_rng(3)
+    model = nets.ActorCritic(3, "discrete", 2, rng, arch="shared")
+    obs, actions, returns, _, _ = make_batch(rng, "discrete", 3, 2, 6)
+    info = nets.a2c_loss(model, obs, actions, returns, vf_coef=0.5, ent_coef=0.01)
+    grads_default = {k: g.copy() for k, g in model.grads.items()}
+    head, values = model.forward(obs)
+    d = model.dist(head)
+    assert info.policy_loss == pytest.approx(-np.mean((returns - values) * d.log_prob(actions)))
+    assert info.value_loss == pytest.approx(np.mean((returns - values) ** 2))
+    assert info.entropy == pytest.approx(np.mean(d.entropy()))
+    assert info.loss == pytest.approx(info.policy_loss + 0.5 * info.value_loss - 0.01 * info.entropy)
+    nets.a2c_loss(model, obs, actions, returns, advantages=returns - values, vf_coef=0.5, ent_coef=0.01)
+    for k, g in model.grads.items():
+        np.testing.assert_array_equal(g, grads_default[k], err_msg=k)
+
+
+def test_rmsprop_matches_the_formula_over_several_steps():
+    rng = np.random.default_rng(0)
+    params = {"a": rng.standard_normal((3, 2)), "b": rng.standard_normal(4)}
+    expected = {k: v.copy() for k, v in params.items()}
+    v_ref = {k: np.zeros_like(v) for k, v in params.items()}
+    opt = nets.RMSProp(params, lr=0.01, alpha=0.9, eps=1e-5)
+    for _ in range(5):
+        grads = {k: rng.standard_normal(v.shape) for k, v in params.items()}
+        opt.step(grads)
+        for k in params:
+            v_ref[k] = 0.9 * v_ref[k] + 0.1 * grads[k] ** 2
+            expected[k] = expected[k] - 0.01 * grads[k] / (np.sqrt(v_ref[k]) + 1e-5)
+    for k in params:
+        np.testing.assert_allclose(params[k], expected[k], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(opt.state[k], v_ref[k], rtol=1e-12)
+
+
+def test_clip_grad_norm():
+    rng = np.random.default_rng(0)
+    grads = {"a": rng.standard_normal((4, 4)), "b": rng.standard_normal(3)}
+    total = np.sqrt(sum(np.sum(g**2) for g in grads.values()))
+    assert nets.clip_grad_norm(grads, 0.5) == pytest.approx(total)
+    after = np.sqrt(sum(np.sum(g**2) for g in grads.values()))
+    assert after == pytest.approx(0.5, rel=1e-5)
+    small = {k: g * 0.1 / after for k, g in grads.items()}
+    before = {k: g.copy() for k, g in small.items()}
+    nets.clip_grad_norm(small, 0.5)
+    for k in small:
+        np.testing.assert_array_equal(small[k], before[k])
+
+
+def test_orthogonal_init_and_head_gains():
+    rng = np.random.default_rng(0)
+    w = nets.orthogonal((8, 3), 2.0, rng)
+    np.testing.assert_allclose(w.T @ w, 4.0 * np.eye(3), atol=1e-12)
+    model = nets.ActorCritic(8, "discrete", 3, rng)
+    pi = model.params["pi_head.W"]
+    np.testing.assert_allclose(pi.T @ pi, 1e-4 * np.eye(3), atol=1e-12)
+    assert not model.params["pi_head.b"].any()
+
+
+def test_same_seed_same_weights_and_dtype():
+    a = nets.ActorCritic(4, "continuous", 2, np.random.default_rng(7), dtype=np.float32)
+    b = nets.ActorCritic(4, "continuous", 2, np.random.default_rng(7), dtype=np.float32)
+    c = nets.ActorCritic(4, "continuous", 2, np.random.default_rng(8), dtype=np.float32)
+    assert a.params.keys() == b.params.keys()
+    for k in a.params:
+        assert a.params[k].dtype == np.float32
+        np.testing.assert_array_equal(a.params[k], b.params[k])
+    assert not np.array_equal(a.params["pi_trunk.0.W"], c.params["pi_trunk.0.W"])
+    assert a.forward(np.ones((2, 4)))[0].dtype == np.float32
+
+
+def trained_pair(rng):
+    model = nets.ActorCritic(3, "continuous", 2, rng, arch="shared")
+    opt = nets.RMSProp(model.params)
+    obs, actions, returns, _, _ = make_batch(rng, "continuous", 3, 2, 5)
+    for _ in range(3):
+        nets.a2c_loss(model, obs, actions, returns)
+        opt.step(model.grads)
+    return model, opt
+
+
+def test_save_load_round_trip(tmp_path):
+    model, opt = trained_pair(np.random.default_rng(0))
+    path = str(tmp_path / "model.npz")
+    nets.save_checkpoint(path, model, opt, {"obs_rms/mean": np.arange(3.0)})
+    fresh = nets.ActorCritic(3, "continuous", 2, np.random.default_rng(1), arch="shared")
+    fresh_opt = nets.RMSProp(fresh.params)
+    extra = nets.load_checkpoint(path, fresh, fresh_opt)
+    for k in model.params:
+        np.testing.assert_array_equal(fresh.params[k], model.params[k])
+        np.testing.assert_array_equal(fresh_opt.state[k], opt.state[k])
+    np.testing.assert_array_equal(extra["obs_rms/mean"], np.arange(3.0))
+    assert [p.name for p in tmp_path.iterdir()] == ["model.npz"]  # no temporary file left
+
+
+def test_load_into_another_shape_is_a_clear_error(tmp_path):
+    model, opt = trained_pair(np.random.default_rng(0))
+    path = str(tmp_path / "model.npz")
+    nets.save_checkpoint(path, model, opt)
+    other = nets.ActorCritic(3, "continuous", 2, np.random.default_rng(0), hidden=(32, 32), arch="shared")
+    with pytest.raises(ValueError, match=r"pi_head\.W has shape \(64, 2\) but this network needs \(32, 2\)"):
+        nets.load_checkpoint(path, other)
+    separate = nets.ActorCritic(3, "continuous", 2, np.random.default_rng(0), arch="separate")
+    with pytest.raises(ValueError, match="saved from another network"):
+        nets.load_checkpoint(path, separate)
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    model, opt = trained_pair(np.random.default_rng(0))
+    path = tmp_path / "model.npz"
+    nets.save_checkpoint(str(path), model, opt)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        nets.load_checkpoint(str(path), model)
+
+
+def test_nothing_imports_an_autograd_framework():
+    root = pathlib.Path(__file__).resolve().parents[1]
+    pattern = re.compile(r"^\s*(import|from)\s+(torch|jax|tensorflow)\b", re.M)
+    files = [p for p in root.rglob("*.py") if not any(part.startswith(".") for part in p.relative_to(root).parts)]
+    assert len(files) >= 3
+    offenders = [str(p) for p in files if pattern.search(p.read_text())]
+    assert offenders == []

@@ -293,12 +293,14 @@ class ActorCritic:
 
 @dataclass
 class LossInfo:
-    """The A2C loss of one batch and its parts (all floats, means over the batch)."""
+    """The A2C loss of one batch, its parts (means over the batch) and the critic's explained variance."""
 
     loss: float
     policy_loss: float
     value_loss: float
     entropy: float
+    explained_variance: float
+    """1 - Var(R - V) / Var(R): how much of the returns' variance the critic explains (nan if Var(R) = 0)."""
 
 
 def a2c_loss(
@@ -347,7 +349,9 @@ def a2c_loss(
         d_mean = d_logp[:, None] * g_logp[0] + d_ent * g_ent[0]
         d_log_std = (d_logp[:, None] * g_logp[1] + d_ent * g_ent[1]).sum(axis=0)
         model.backward(d_mean, d_values, d_log_std)
-    return LossInfo(float(loss), float(policy_loss), float(value_loss), float(mean_entropy))
+    var_returns = np.var(returns)
+    explained = 1.0 - np.var(err) / var_returns if var_returns > 0 else np.nan
+    return LossInfo(float(loss), float(policy_loss), float(value_loss), float(mean_entropy), float(explained))
 
 
 def clip_grad_norm(grads: dict[str, np.ndarray], max_norm: float) -> float:

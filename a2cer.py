@@ -1,0 +1,725 @@
+"""A2CER: advantage actor-critic with experience replay (the paper's Algorithm 1), in plain NumPy.
+
+    python a2cer.py --env CartPole-v1 --buffer 10 --sample 5     # A2C with replay (Sec. III-B)
+    python a2cer.py --env CartPole-v1 --buffer 0                 # the A2C baseline (Sec. IV-A)
+
+The N "threads" of Algorithm 1 are the N members of a synchronous vector env (``envs.py``); they share
+one network (``nets.py``), so "synchronize thread-specific parameters" is implicit. Each update:
+
+1. every thread acts for ``t_max`` (``--nsteps``) steps                       -> ``collect``
+2. R <- V(s_t) (0 at a terminal), R <- r_i + gamma R backwards               -> ``nstep_returns``
+3. "Add the trajectory into replay buffer"; the latest trajectory plus
+   ``--sample`` past ones per thread form the minibatch (Sec. III-B)          -> ``ReplayBuffer``
+4. the policy and value gradients of Algorithm 1 over the whole minibatch,
+   one RMSProp step ("Replay the mini-batch and update the network")         -> ``learn``
+
+Importable as well as runnable:
+
+    >>> from a2cer import Config, preset_config, train
+    >>> config = preset_config("CartPole-v1", total_steps=2000, quiet=True, logdir="/tmp/a2cer-doc")
+    >>> summary = train(config)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import typing
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+import nets
+from envs import Envs, InputError, check_env_id, is_mujoco
+
+
+@dataclass
+class Config:
+    """Every setting of a run; each field is a command-line flag (``total_steps`` -> ``--total-steps``)."""
+
+    env: str = "CartPole-v1"
+    """Gymnasium environment id (CartPole-v1, MountainCar-v0, InvertedPendulum-v5, Hopper-v5, ...)."""
+    buffer: int = 0
+    """Replay buffer size: past trajectories kept per thread (Sec. III-B). 0 is the A2C baseline."""
+    sample: int = 0
+    """Past trajectories replayed per thread and update, besides the latest one (at most --buffer)."""
+    prioritized: bool = False
+    """Sample past trajectories with probability softmax(return / temperature) instead of uniformly."""
+    temperature: float = 1.0
+    """Softmax temperature of prioritised sampling; large values approach uniform sampling."""
+    correction: Literal["none", "vtrace"] = "none"
+    """Off-policy correction of replayed data: none (the paper) or vtrace (IMPALA, rho-bar = c-bar = 1)."""
+    nenvs: int = 16
+    """Parallel environments, the paper's threads."""
+    nsteps: int = 5
+    """Steps each thread acts per update: Algorithm 1's t_max."""
+    total_steps: int = 1_000_000
+    """Environment steps to train for, summed over all threads."""
+    seed: int = 1
+    """Seed of the network, the action sampling, replay sampling and the environments (member i: seed + i)."""
+    lr: float = 7e-4
+    """RMSProp learning rate."""
+    gamma: float = 0.99
+    """Discount factor."""
+    ent_coef: float = 0.01
+    """Weight of the entropy bonus in the loss."""
+    vf_coef: float = 0.5
+    """Weight of the value loss (R - V(s))^2."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clipping limit."""
+    rms_alpha: float = 0.99
+    """RMSProp smoothing constant alpha."""
+    rms_eps: float = 1e-5
+    """RMSProp epsilon (added outside the square root, as in PyTorch)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of each trunk."""
+    arch: Literal["shared", "separate"] = "separate"
+    """shared: one trunk for policy and value (paper, Sec. II); separate: one trunk each (SB3's default)."""
+    activation: Literal["tanh", "relu"] = "tanh"
+    """Hidden-layer activation."""
+    norm_obs: bool | None = None
+    """Normalise observations with running statistics (default: on for MuJoCo envs, off otherwise)."""
+    norm_reward: bool = False
+    """Scale rewards by the running std of the discounted return."""
+    logdir: str = ""
+    """Output directory (default: runs/<env>__b<buffer>_s<sample>[_p]__seed<seed>)."""
+    save: str = ""
+    """Where to write the model checkpoint (default: <logdir>/model.npz)."""
+    load: str = ""
+    """Start from this checkpoint's parameters, optimizer state and normalisation statistics."""
+    overwrite: bool = False
+    """Replace the outputs of an earlier run in --logdir instead of refusing."""
+    log_interval: int = 100
+    """Updates between rows of progress.csv."""
+    save_interval: int = 1000
+    """Updates between checkpoints (one is always written at the end)."""
+    quiet: bool = False
+    """Print nothing while training."""
+
+
+# Per-environment presets: applied by ``preset_config`` and the CLI, any explicit flag overrides them.
+PRESETS: dict[str, dict] = {
+    # RL Baselines3 Zoo a2c.yml (CartPole-v1: n_envs 8, ent_coef 0.0).
+    "CartPole-v1": {"nenvs": 8, "ent_coef": 0.0},
+    # RL Baselines3 Zoo a2c.yml (MountainCar-v0: n_envs 16, normalize obs, ent_coef 0.0).
+    "MountainCar-v0": {"nenvs": 16, "ent_coef": 0.0, "norm_obs": True},
+    # Our tuning runs (README, "Results"): observation normalisation, no entropy bonus.
+    "InvertedPendulum-v5": {"ent_coef": 0.0, "norm_obs": True},
+}
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each dataclass field, read from the class source (the CLI help text)."""
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = nxt.value.value
+    return docs
+
+
+def preset_config(env: str, **overrides) -> Config:
+    """A Config for ``env`` with its preset (PRESETS) applied, then ``overrides``."""
+    return Config(env=env, **{**PRESETS.get(env, {}), **overrides})
+
+
+def resolve(config: Config) -> Config:
+    """Fill the settings whose default depends on others (logdir, save path, norm_obs)."""
+    tag = f"b{config.buffer}_s{config.sample}{'_p' if config.prioritized else ''}"
+    logdir = config.logdir or os.path.join("runs", f"{config.env}__{tag}__seed{config.seed}")
+    norm_obs = is_mujoco(config.env) if config.norm_obs is None else config.norm_obs
+    return dataclasses.replace(
+        config, logdir=logdir, save=config.save or os.path.join(logdir, "model.npz"), norm_obs=norm_obs
+    )
+
+
+def validate(config: Config) -> None:
+    """Raise InputError, saying what to change, for any setting out of range or contradicting another."""
+    check_env_id(config.env)
+    positive = ("nenvs", "nsteps", "total_steps", "lr", "temperature", "max_grad_norm", "rms_eps")
+    positive += ("log_interval", "save_interval")
+    for name in positive:
+        if not getattr(config, name) > 0:
+            raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
+    for name in ("buffer", "sample", "ent_coef", "vf_coef"):
+        if getattr(config, name) < 0:
+            raise InputError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(config, name)}")
+    if not 0 < config.gamma <= 1:
+        raise InputError(f"--gamma must be in (0, 1], got {config.gamma}")
+    if not 0 <= config.rms_alpha < 1:
+        raise InputError(f"--rms-alpha must be in [0, 1), got {config.rms_alpha}")
+    if not config.hidden or min(config.hidden) < 1:
+        raise InputError(f"--hidden needs one or more positive sizes, got {config.hidden}")
+    if config.sample > config.buffer:
+        raise InputError(
+            f"--sample {config.sample} is larger than --buffer {config.buffer}: "
+            "a thread cannot replay more past trajectories than it keeps"
+        )
+    if config.buffer > 0 and config.sample == 0:
+        raise InputError(f"--buffer {config.buffer} with --sample 0 replays nothing: give --sample 1 or more")
+    if config.buffer == 0 and (config.prioritized or config.correction != "none"):
+        raise InputError("--prioritized and --correction need replay: give --buffer and --sample")
+    if config.correction not in ("none", "vtrace"):
+        raise InputError(f"--correction must be none or vtrace, got {config.correction!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Trajectories (Sec. III-B: "each tuple in the replay buffer is a single trajectory").
+
+
+@dataclass
+class Trajectories:
+    """M trajectories of T = t_max steps for each of N threads; every array is (N, M, T, ...).
+
+    A trajectory is one pass of Algorithm 1's inner loop for one thread; it may cross an episode end
+    (the done flags say where). ``obs`` is raw (normalised at use) and has T + 1 rows, the last being
+    the bootstrap observation s_t.
+    """
+
+    obs: np.ndarray  # (N, M, T + 1, obs_dim) raw observations
+    actions: np.ndarray  # (N, M, T) ints, or (N, M, T, action_dim) unclipped Gaussian samples
+    rewards: np.ndarray  # (N, M, T) training rewards (scaled if --norm-reward)
+    terminated: np.ndarray  # (N, M, T) bool
+    truncated: np.ndarray  # (N, M, T) bool
+    valid: np.ndarray  # (N, M, T) bool: False on the NEXT_STEP autoreset steps (never trained on)
+    logp: np.ndarray  # (N, M, T) log mu(a|s) of the behaviour policy that acted
+    returns: np.ndarray  # (N, M, T) R computed when the trajectory was collected
+
+    @classmethod
+    def zeros(cls, n: int, m: int, t: int, obs_dim: int, envs: Envs) -> Trajectories:
+        continuous = envs.action_kind == "continuous"
+        action_shape, action_dtype = ((envs.action_dim,), np.float64) if continuous else ((), np.int64)
+        return cls(
+            obs=np.zeros((n, m, t + 1, obs_dim)),
+            actions=np.zeros((n, m, t, *action_shape), dtype=action_dtype),
+            rewards=np.zeros((n, m, t)),
+            terminated=np.zeros((n, m, t), dtype=bool),
+            truncated=np.zeros((n, m, t), dtype=bool),
+            valid=np.zeros((n, m, t), dtype=bool),
+            logp=np.zeros((n, m, t)),
+            returns=np.zeros((n, m, t)),
+        )
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def take(self, idx: np.ndarray) -> Trajectories:
+        """Per-thread selection: idx (N, k) indices into M -> Trajectories with M = k."""
+        rows = np.arange(idx.shape[0])[:, None]
+        return Trajectories(**{k: v[rows, idx] for k, v in self.arrays().items()})
+
+    def concat(self, other: Trajectories) -> Trajectories:
+        return Trajectories(**{k: np.concatenate([v, getattr(other, k)], axis=1) for k, v in self.arrays().items()})
+
+    @property
+    def nbytes(self) -> int:
+        return sum(v.nbytes for v in self.arrays().values())
+
+
+class ReplayBuffer:
+    """Sec. III-B: "for each thread, a replay buffer is created" holding its last ``capacity`` trajectories.
+
+    Storage is one preallocated ring of shape (N, capacity, T, ...): slot ``pos`` is overwritten next,
+    so the oldest trajectory is dropped first. Thread i samples only from row i. ``sample`` draws k
+    distinct past trajectories per thread, uniformly or with the softmax priority of Sec. IV-B:
+
+        p_j = exp((G_j - max G) / T) / sum_l exp((G_l - max G) / T),   G_j = R at the trajectory's first step.
+
+    Drawing without replacement uses the Gumbel-top-k trick: the k largest of log p_j + Gumbel noise
+    are a sample of k distinct items drawn one after another with probabilities p (renormalised after
+    each draw); with uniform keys it is a uniformly random subset.
+    """
+
+    def __init__(self, capacity: int, n: int, t: int, obs_dim: int, envs: Envs):
+        self.capacity = capacity
+        self.data = Trajectories.zeros(n, capacity, t, obs_dim, envs)
+        self.pos = 0
+        self.size = 0
+
+    def add(self, traj: Trajectories) -> None:
+        """Store the latest trajectory of every thread (traj has M = 1)."""
+        for k, v in self.data.arrays().items():
+            v[:, self.pos] = getattr(traj, k)[:, 0]
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, k: int, rng: np.random.Generator, prioritized: bool, temperature: float) -> Trajectories:
+        """k distinct stored trajectories per thread (all of them while fewer are stored). -> M = min(k, size)."""
+        n = self.data.obs.shape[0]
+        k = min(k, self.size)
+        if prioritized:
+            g = self.data.returns[:, : self.size, 0]  # (N, size): G_j
+            keys = (g - g.max(axis=1, keepdims=True)) / temperature + rng.gumbel(size=g.shape)
+        else:
+            keys = rng.random((n, self.size))
+        idx = np.argsort(-keys, axis=1, kind="stable")[:, :k]  # (N, k) top-k keys
+        return self.data.take(idx)
+
+
+# ----------------------------------------------------------------------------------------------
+# Returns and V-trace targets. Shapes (..., T) with values (..., T + 1): V(s_0) ... V(s_T).
+
+
+def nstep_returns(
+    rewards: np.ndarray, values: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, gamma: float
+) -> np.ndarray:
+    """Algorithm 1's returns: R <- V(s_t) (0 at a terminal), then R <- r_i + gamma R for i = t-1 .. t_start.
+
+    Within a segment an episode end cuts the recursion: after a terminal R = 0, after a time limit
+    R = V(final obs), which under NEXT_STEP autoreset is ``values[..., i + 1]``.
+    rewards, terminated, truncated: (..., T); values: (..., T + 1) -> returns (..., T).
+    """
+    returns = np.empty_like(rewards)
+    ret = values[..., -1]  # R <- V(s_t) at the segment end
+    for i in reversed(range(rewards.shape[-1])):  # a loop over the t_max steps, vectorised over threads
+        ret = np.where(terminated[..., i], 0.0, np.where(truncated[..., i], values[..., i + 1], ret))
+        ret = rewards[..., i] + gamma * ret  # Algorithm 1: R <- r_i + gamma R
+        returns[..., i] = ret
+    return returns
+
+
+def vtrace(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    log_ratio: np.ndarray,
+    gamma: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """V-trace targets (Espeholt et al. 2018, IMPALA) with rho-bar = c-bar = 1.
+
+    Eq. (1): v_s = V(x_s) + sum_{t>=s} gamma^(t-s) (prod_{s<=i<t} c_i) delta_t,
+             delta_t = rho_t (r_t + gamma V(x_{t+1}) - V(x_t)),
+    computed by the recursion of Remark 1: v_s - V(x_s) = delta_s + gamma c_s (v_{s+1} - V(x_{s+1})).
+    Sec. 4.2: the policy gradient uses rho_s (r_s + gamma v_{s+1} - V(x_s)).
+    Episode ends cut the recursion as in ``nstep_returns``. On-policy (log_ratio = 0) v_s equals the
+    n-step return R_s and the advantage equals R_s - V(x_s).
+
+    log_ratio = log pi(a|s) - log mu(a|s): (..., T). -> (v_s (..., T), advantages (..., T), rho (..., T)).
+    """
+    rho = np.minimum(1.0, np.exp(log_ratio))  # rho_t = c_t = min(1, pi/mu)
+    done = terminated | truncated
+    next_values = np.where(terminated, 0.0, values[..., 1:])  # V(x_{t+1}); V(final obs) on truncation
+    deltas = rho * (rewards + gamma * next_values - values[..., :-1])
+    acc = np.zeros_like(values[..., -1])
+    vs_minus_v = np.empty_like(rewards)
+    for s in reversed(range(rewards.shape[-1])):
+        acc = deltas[..., s] + gamma * rho[..., s] * np.where(done[..., s], 0.0, acc)  # Remark 1
+        vs_minus_v[..., s] = acc
+    vs = values[..., :-1] + vs_minus_v
+    vs_next = np.concatenate([vs[..., 1:], values[..., -1:]], axis=-1)  # v_{s+1}; V(x_T) at the end
+    vs_next = np.where(terminated, 0.0, np.where(truncated, values[..., 1:], vs_next))
+    return vs, rewards + gamma * vs_next - values[..., :-1], rho
+
+
+# ----------------------------------------------------------------------------------------------
+# Run outputs: monitor.csv (one row per episode), progress.csv (one row per log interval), config.json.
+
+PROGRESS_FIELDS = (
+    "step updates fps return_mean return_median return_min return_max "
+    "policy_loss value_loss entropy grad_norm explained_variance"
+).split()
+
+
+def write_atomic(path: str, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def run_info() -> dict:
+    """Package versions and the git commit, recorded in config.json."""
+    import gymnasium
+
+    info = {"python": sys.version.split()[0], "numpy": np.__version__, "gymnasium": gymnasium.__version__}
+    try:
+        import mujoco
+
+        info["mujoco"] = mujoco.__version__
+    except ImportError:
+        info["mujoco"] = None
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        info["git_commit"] = commit.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        info["git_commit"] = None
+    return info
+
+
+class RunLog:
+    """The files of one run in ``logdir``, flushed as they are written."""
+
+    def __init__(self, config: Config, preset: dict):
+        os.makedirs(config.logdir, exist_ok=True)
+        self.t_start = time.time()
+        doc = {"config": dataclasses.asdict(config), "preset": preset, **run_info()}
+        write_atomic(os.path.join(config.logdir, "config.json"), json.dumps(doc, indent=2) + "\n")
+        self.monitor = open(os.path.join(config.logdir, "monitor.csv"), "w")
+        self.monitor.write("#" + json.dumps({"t_start": self.t_start, "env_id": config.env}) + "\n")
+        self.monitor.write("r,l,t,thread,step\n")
+        self.progress = open(os.path.join(config.logdir, "progress.csv"), "w")
+        self.progress.write(",".join(PROGRESS_FIELDS) + "\n")
+
+    def episodes(self, episodes: list[tuple[float, int, int]], step: int) -> None:
+        for ret, length, thread in episodes:
+            self.monitor.write(f"{ret:.6g},{length},{time.time() - self.t_start:.3f},{thread},{step}\n")
+        if episodes:
+            self.monitor.flush()
+
+    def row(self, row: dict) -> None:
+        self.progress.write(",".join(f"{row[k]:.6g}" for k in PROGRESS_FIELDS) + "\n")
+        self.progress.flush()
+
+    def close(self) -> None:
+        self.monitor.close()
+        self.progress.close()
+
+
+class ProgressLine:
+    """One status line: redrawn in place on a terminal (every 0.5 s), a plain line every 10 s otherwise."""
+
+    def __init__(self, total_steps: int, quiet: bool):
+        self.total, self.quiet = total_steps, quiet
+        self.tty = sys.stdout.isatty()
+        self.t0 = self.last = time.time()
+
+    def show(self, step: int, recent: deque, force: bool = False) -> None:
+        now = time.time()
+        if self.quiet or not (force or now - self.last >= (0.5 if self.tty else 10.0)):
+            return
+        self.last = now
+        sps = step / max(now - self.t0, 1e-9)
+        mean = f"{np.mean(recent):8.2f}" if recent else "     n/a"
+        eta = (self.total - step) / max(sps, 1e-9)
+        line = f"step {step:>10,}/{self.total:,}  {sps:7.0f} steps/s  return(100) {mean}  ETA {eta:6.0f}s"
+        print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", flush=True)
+
+    def done(self) -> None:
+        if self.tty and not self.quiet:
+            print()
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm 1.
+
+
+def collect(envs: Envs, model: nets.ActorCritic, rng: np.random.Generator, obs: np.ndarray, seg: Trajectories):
+    """Every thread acts for t_max steps ("Perform a_t according to policy pi(a_t|s_t; theta')").
+
+    Fills ``seg`` (M = 1) in place, including the returns. -> (next observations, finished episodes).
+    """
+    nsteps = seg.rewards.shape[2]
+    values = np.empty((envs.num_envs, nsteps + 1))  # (N, T + 1)
+    episodes = []
+    for t in range(nsteps):
+        head, values[:, t] = model.forward(envs.normalize_obs(obs))
+        dist = model.dist(head)
+        actions = dist.sample(rng)
+        seg.obs[:, 0, t], seg.actions[:, 0, t], seg.logp[:, 0, t] = obs, actions, dist.log_prob(actions)
+        step = envs.step(actions)  # "Receive reward r_t and new state s_{t+1}"
+        seg.rewards[:, 0, t], seg.terminated[:, 0, t], seg.truncated[:, 0, t] = (
+            step.reward,
+            step.terminated,
+            step.truncated,
+        )
+        seg.valid[:, 0, t] = ~step.reset_step
+        episodes += step.episodes
+        obs = step.obs
+    seg.obs[:, 0, nsteps] = obs
+    values[:, nsteps] = model.value(envs.normalize_obs(obs))  # R <- V(s_t) for non-terminal s_t
+    seg.returns[:, 0] = nstep_returns(seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], envs.gamma)
+    return obs, episodes
+
+
+def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Trajectories, config: Config) -> dict:
+    """The gradients of Algorithm 1 over the whole minibatch and one RMSProp step with clipping.
+
+    Targets are the stored returns (``--correction none``, as the paper) or V-trace targets recomputed
+    with the current network (``--correction vtrace``). Autoreset steps are left out.
+    """
+    obs = envs.normalize_obs(batch.obs)  # (N, M, T + 1, obs_dim)
+    returns, advantages, weights = batch.returns, None, None
+    if config.correction == "vtrace":
+        n, m, t1, obs_dim = obs.shape
+        head, values = model.forward(obs.reshape(-1, obs_dim))
+        head = head.reshape(n, m, t1, -1)[:, :, :-1].reshape(n * m * (t1 - 1), -1)
+        logp = model.dist(head).log_prob(batch.actions.reshape(n * m * (t1 - 1), *batch.actions.shape[3:]))
+        log_ratio = logp.reshape(n, m, t1 - 1) - batch.logp
+        returns, advantages, weights = vtrace(
+            batch.rewards, values.reshape(n, m, t1), batch.terminated, batch.truncated, log_ratio, config.gamma
+        )
+    valid = batch.valid
+    info = nets.a2c_loss(
+        model,
+        obs[:, :, :-1][valid],  # (B, obs_dim), B = valid steps of the minibatch
+        batch.actions[valid],
+        returns[valid],
+        advantages=None if advantages is None else advantages[valid],
+        weights=None if weights is None else weights[valid],
+        vf_coef=config.vf_coef,
+        ent_coef=config.ent_coef,
+    )
+    grad_norm = nets.clip_grad_norm(model.grads, config.max_grad_norm)
+    if not (math.isfinite(info.loss) and math.isfinite(grad_norm)):
+        raise FloatingPointError(f"non-finite loss {info.loss} or gradient norm {grad_norm}")
+    opt.step(model.grads)
+    return {**dataclasses.asdict(info), "grad_norm": grad_norm}
+
+
+def checkpoint_extra(config: Config, envs: Envs, rng: np.random.Generator, step: int, update: int) -> dict:
+    return {
+        **envs.state_dict(),
+        "config": np.array(json.dumps(dataclasses.asdict(config))),
+        "rng": np.array(json.dumps(rng.bit_generator.state)),
+        "counters": np.array([step, update]),
+    }
+
+
+def build(config: Config, rng: np.random.Generator, training: bool = True) -> tuple[Envs, nets.ActorCritic]:
+    """The vector env and the network for ``config``."""
+    envs = Envs(config.env, config.nenvs, config.seed, config.norm_obs, config.norm_reward, config.gamma)
+    envs.training = training
+    model = nets.ActorCritic(
+        envs.obs_dim, envs.action_kind, envs.action_dim, rng, config.hidden, config.arch, config.activation
+    )
+    return envs, model
+
+
+def load_into(path: str, model: nets.ActorCritic, opt: nets.RMSProp | None, envs: Envs) -> dict:
+    """Load a checkpoint into model, optimizer and env statistics; InputError saying what is wrong."""
+    if not os.path.isfile(path):
+        raise InputError(f"checkpoint {path} does not exist: give the model.npz of a finished or saved run")
+    try:
+        extra = nets.load_checkpoint(path, model, opt)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    stored = json.loads(str(extra["config"])) if "config" in extra else {}
+    if stored.get("env", envs.env_id) != envs.env_id:
+        raise InputError(f"checkpoint {path} was trained on {stored['env']}, not {envs.env_id}")
+    envs.load_state_dict(extra)
+    return stored
+
+
+def train(config: Config) -> dict:
+    """Run Algorithm 1 for ``config.total_steps`` steps; write the run outputs; return a summary dict."""
+    config = resolve(config)
+    validate(config)
+    if os.path.exists(os.path.join(config.logdir, "monitor.csv")) and not config.overwrite:
+        raise InputError(f"{config.logdir} already holds a run: pass --overwrite or choose another --logdir")
+    rng = np.random.default_rng(config.seed)  # the one generator: network init, actions, replay sampling
+    envs, model = build(config, rng)
+    opt = nets.RMSProp(model.params, config.lr, config.rms_alpha, config.rms_eps)
+    if config.load:
+        load_into(config.load, model, opt, envs)
+    n, t = config.nenvs, config.nsteps
+    seg = Trajectories.zeros(n, 1, t, envs.obs_dim, envs)
+    replay = ReplayBuffer(config.buffer, n, t, envs.obs_dim, envs) if config.buffer > 0 else None
+    preset = PRESETS.get(config.env, {})
+    log = RunLog(config, preset)
+    progress = ProgressLine(config.total_steps, config.quiet)
+    if not config.quiet:
+        print(f"A2CER on {config.env}: {n} threads x {t} steps, buffer {config.buffer}, sample {config.sample}")
+        if preset:
+            print(f"preset for {config.env}: {preset} (explicit flags override it)")
+        if replay is not None:
+            print(f"replay storage: {replay.data.nbytes / 2**10:,.0f} KiB, preallocated (stays flat)")
+    recent: deque = deque(maxlen=100)  # Sec. III-C: running mean over the last 100 episodes
+    n_updates = math.ceil(config.total_steps / (n * t))
+    stop = {"signal": None}
+
+    def on_signal(signum, frame):
+        stop["signal"] = signum
+
+    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    obs = envs.reset()
+    step = update = 0
+    stats: dict = {}
+    try:
+        for update in range(1, n_updates + 1):
+            # Algorithm 1: "Reset gradient" / "Synchronize thread-specific parameters" - the threads share
+            # one network, and learn() computes the gradients afresh, so there is nothing to reset or copy.
+            obs, episodes = collect(envs, model, rng, obs, seg)
+            step += n * t
+            log.episodes(episodes, step)
+            recent.extend(e[0] for e in episodes)
+            batch = seg
+            if replay is not None:
+                # Sec. III-B: the latest trajectory is always sampled, plus --sample past ones per thread.
+                if replay.size:
+                    batch = seg.concat(replay.sample(config.sample, rng, config.prioritized, config.temperature))
+                replay.add(seg)  # Algorithm 1: "Add the trajectory into replay buffer"
+            try:
+                stats = learn(model, opt, envs, batch, config)  # "Replay the mini-batch and update the network"
+            except FloatingPointError as e:
+                raise FloatingPointError(f"training diverged at update {update} (step {step}): {e}") from None
+            envs.update_obs_stats(seg.obs[:, 0, :-1].reshape(-1, envs.obs_dim))
+            if update % config.log_interval == 0 or update == n_updates:
+                log.row(progress_row(step, update, progress.t0, recent, stats))
+            if update % config.save_interval == 0:
+                nets.save_checkpoint(config.save, model, opt, checkpoint_extra(config, envs, rng, step, update))
+            progress.show(step, recent, force=update == n_updates)
+            if stop["signal"] is not None:
+                break
+    finally:
+        for s, h in old_handlers.items():
+            signal.signal(s, h)
+        log.close()
+        envs.close()
+        progress.done()
+    nets.save_checkpoint(config.save, model, opt, checkpoint_extra(config, envs, rng, step, update))
+    summary = {
+        "env": config.env,
+        "logdir": config.logdir,
+        "model": config.save,
+        "steps": step,
+        "updates": update,
+        "episodes": sum(1 for _ in open(os.path.join(config.logdir, "monitor.csv"))) - 2,
+        "return_mean_100": float(np.mean(recent)) if recent else None,
+        "seconds": time.time() - progress.t0,
+        "interrupted": stop["signal"] is not None,
+    }
+    write_atomic(os.path.join(config.logdir, "summary.json"), json.dumps(summary, indent=2) + "\n")
+    if not config.quiet:
+        print(f"done: {step:,} steps, mean return of the last 100 episodes {summary['return_mean_100']}")
+        print(f"outputs in {config.logdir}")
+    return summary
+
+
+def progress_row(step: int, update: int, t0: float, recent: deque, stats: dict) -> dict:
+    r = np.array(recent) if recent else np.array([np.nan])
+    return {
+        "step": step,
+        "updates": update,
+        "fps": step / max(time.time() - t0, 1e-9),
+        "return_mean": r.mean(),
+        "return_median": np.median(r),
+        "return_min": r.min(),
+        "return_max": r.max(),
+        **{k: stats[k] for k in ("policy_loss", "value_loss", "entropy", "grad_norm", "explained_variance")},
+    }
+
+
+def evaluate(path: str, episodes: int, seed: int = 0, env: str | None = None) -> np.ndarray:
+    """Run the saved policy's most likely action for ``episodes`` episodes; -> their raw returns.
+
+    Normalisation statistics are the checkpoint's, frozen. Each of up to 16 parallel envs runs a
+    fixed quota of episodes, so short episodes are not over-represented.
+    """
+    if not os.path.isfile(path):
+        raise InputError(f"checkpoint {path} does not exist: give the model.npz of a finished or saved run")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            stored = json.loads(str(data["config"]))
+    except Exception as e:
+        raise InputError(f"{path} is not a readable A2CER checkpoint ({type(e).__name__}: {e})") from None
+    if env is not None and env != stored["env"]:
+        raise InputError(f"checkpoint {path} was trained on {stored['env']}, not {env}")
+    n = min(episodes, 16)
+    config = dataclasses.replace(Config(**{**stored, "hidden": tuple(stored["hidden"])}), nenvs=n, seed=seed)
+    envs, model = build(config, np.random.default_rng(seed), training=False)
+    load_into(path, model, None, envs)
+    quota = np.array([episodes // n + (i < episodes % n) for i in range(n)])
+    returns: list[float] = []
+    done_count = np.zeros(n, dtype=int)
+    obs = envs.reset()
+    while (done_count < quota).any():
+        head, _ = model.forward(envs.normalize_obs(obs))
+        step = envs.step(model.dist(head).mode())
+        for ret, _, thread in step.episodes:
+            if done_count[thread] < quota[thread]:
+                returns.append(ret)
+            done_count[thread] += 1
+        obs = step.obs
+    envs.close()
+    return np.array(returns)
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line: a thin layer over Config, train and evaluate.
+
+
+EXAMPLES = (
+    """examples:
+  python a2cer.py --env CartPole-v1 --buffer 10 --sample 5          replay, 10 kept and 5 replayed per thread
+  python a2cer.py --env CartPole-v1 --buffer 0 --total-steps 300000  the A2C baseline
+  python a2cer.py --env CartPole-v1 --buffer 0 --eval 10            evaluate that run's model.npz
+presets: """
+    + ", ".join(PRESETS)
+    + """ have per-environment settings (see PRESETS in a2cer.py)."""
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        description="A2C with experience replay (the paper's Algorithm 1) in plain NumPy.",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    docs, hints, defaults = field_docs(Config), typing.get_type_hints(Config), Config()
+    for f in dataclasses.fields(Config):
+        flag, hint, default = f"--{f.name.replace('_', '-')}", hints[f.name], getattr(defaults, f.name)
+        kw: dict = {"help": docs[f.name], "default": argparse.SUPPRESS}
+        if f.name != "env":
+            kw["help"] += f" (default: {default})"
+        if hint in (bool, bool | None):
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(hint) is Literal:
+            kw["choices"] = typing.get_args(hint)
+        elif typing.get_origin(hint) is tuple:
+            kw.update(type=int, nargs="+", metavar="SIZE")
+        else:
+            kw["type"] = type(default)
+        parser.add_argument(flag, **kw)
+    parser.add_argument(
+        "--eval",
+        type=int,
+        metavar="EPISODES",
+        help="run the --load model (or <logdir>/model.npz) and report its return",
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = vars(build_parser().parse_args(argv))
+    episodes = args.pop("eval", None)
+    env_given = "env" in args
+    if "hidden" in args:
+        args["hidden"] = tuple(args["hidden"])
+    try:
+        config = preset_config(args.pop("env", Config.env), **args)
+        if episodes is not None:
+            if episodes < 1:
+                raise InputError(f"--eval needs 1 or more episodes, got {episodes}")
+            path = config.load or resolve(config).save
+            returns = evaluate(path, episodes, config.seed, env=config.env if env_given else None)
+            print(f"{path}: mean return {returns.mean():.2f} +/- {returns.std():.2f} over {len(returns)} episodes")
+            return 0
+        summary = train(config)
+    except InputError as e:
+        print(f"a2cer.py: error: {e}", file=sys.stderr)
+        return 2
+    except FloatingPointError as e:
+        print(f"a2cer.py: {e}", file=sys.stderr)
+        return 1
+    return 130 if summary["interrupted"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""Synchronous vectorized Gymnasium environments: the paper's parallel "threads" (Algorithm 1).
+
+``Envs`` steps N copies of one Gymnasium environment in lock-step, keeps every finished episode's
+return, length and thread index, clips Gaussian actions to the action bounds, and holds the running
+statistics for observation normalisation and return-based reward scaling.
+
+Autoreset mode: NEXT_STEP, Gymnasium 1.x's default and the only mode of its NumPy
+``CartPoleVectorEnv`` (about 3x faster than a ``SyncVectorEnv`` of CartPoles, same dynamics). After a
+step in which member i terminated or was truncated, the observation returned is that episode's final
+observation; member i's *next* step ignores its action and returns the first observation of a new
+episode with reward 0. ``Envs.step`` reports such steps in ``StepResult.reset_step`` and the trainer
+never trains on them. In exchange the final observation is always the rollout's next row, so on a
+truncation the bootstrap value V(final obs) is the value the policy computed while acting.
+
+Normalisation is done here rather than with Gymnasium's ``NormalizeObservation`` wrapper so that the
+trainer (and the replay buffer) keep the raw observations and normalise them at use with the current
+statistics: stored trajectories stay valid while the statistics move.
+
+Example:
+    >>> envs = Envs("CartPole-v1", num_envs=2, seed=0)
+    >>> envs.reset().shape
+    (2, 4)
+    >>> envs.step(np.array([0, 1])).reward
+    array([1., 1.])
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+
+class InputError(ValueError):
+    """Bad input from the user (an env id, a flag, a checkpoint): the CLI prints it on one line and exits 2."""
+
+
+def is_mujoco(env_id: str) -> bool:
+    """True for the Gymnasium MuJoCo environments (Hopper-v5, ...)."""
+    spec = gym.spec(env_id)
+    return isinstance(spec.entry_point, str) and "gymnasium.envs.mujoco" in spec.entry_point
+
+
+def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
+    """The registry entry of ``env_id``, or an InputError naming the closest registered ids."""
+    try:
+        return gym.spec(env_id)
+    except gym.error.Error:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=4, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
+        raise InputError(f"unknown environment id {env_id!r}{hint}") from None
+
+
+def make_vector_env(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
+    """Gymnasium's NumPy vector env where the id has one (CartPole), a ``SyncVectorEnv`` otherwise."""
+    spec = check_env_id(env_id)
+    mode = "vector_entry_point" if spec.vector_entry_point is not None else "sync"
+    try:
+        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode)
+    except gym.error.DependencyNotInstalled as e:
+        extra = "mujoco" if is_mujoco(env_id) else "the extra it names"
+        raise InputError(f"{env_id} needs {extra}: pip install -r requirements.txt ({e})") from None
+
+
+class RunningMeanStd:
+    """Running mean and variance of a stream of batches (Chan et al.'s parallel update).
+
+    shape: the shape of one sample; ``update(x)`` takes x of shape (B, *shape).
+    """
+
+    def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-4):
+        self.mean = np.zeros(shape)
+        self.var = np.ones(shape)
+        self.count = epsilon
+
+    def update(self, x: np.ndarray) -> None:
+        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + n
+        self.mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta * delta * self.count * n / total
+        self.var = m2 / total
+        self.count = total
+
+
+@dataclass
+class StepResult:
+    """What one lock-step of all N members returns (N = number of threads)."""
+
+    obs: np.ndarray
+    """(N, obs_dim) raw observations; after a done, the episode's final observation."""
+    reward: np.ndarray
+    """(N,) rewards used for training (scaled when reward scaling is on)."""
+    terminated: np.ndarray
+    """(N,) bool: the episode ended in a terminal state (R = 0 after it)."""
+    truncated: np.ndarray
+    """(N,) bool: the episode hit its time limit (bootstrap from V(final obs), not 0)."""
+    reset_step: np.ndarray
+    """(N,) bool: this step was the NEXT_STEP autoreset (action ignored); never trained on."""
+    episodes: list[tuple[float, int, int]] = field(default_factory=list)
+    """(return, length, thread) of every episode that ended in this step, raw rewards."""
+
+
+class Envs:
+    """N Gymnasium environments stepped in lock-step, with episode statistics and normalisation.
+
+    Member i is seeded with ``seed + i`` (CartPoleVectorEnv has one generator for all members, seeded
+    with ``seed``). ``norm_obs`` keeps running observation statistics that the trainer updates with
+    ``update_obs_stats``; ``norm_reward`` divides rewards by the running std of the discounted return
+    (as Stable-Baselines3's VecNormalize). Both are frozen by ``training=False``.
+    """
+
+    OBS_CLIP = 10.0
+    REWARD_CLIP = 10.0
+
+    def __init__(
+        self,
+        env_id: str,
+        num_envs: int,
+        seed: int,
+        norm_obs: bool = False,
+        norm_reward: bool = False,
+        gamma: float = 0.99,
+    ):
+        self.env_id = env_id
+        self.env = make_vector_env(env_id, num_envs)
+        self.num_envs = num_envs
+        self.seed = seed
+        obs_space, act_space = self.env.single_observation_space, self.env.single_action_space
+        if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
+            raise InputError(f"{env_id} has observation space {obs_space}; supported: a 1-D Box")
+        if isinstance(act_space, spaces.Discrete):
+            self.action_kind, self.action_dim = "discrete", int(act_space.n)
+        elif isinstance(act_space, spaces.Box) and len(act_space.shape) == 1:
+            self.action_kind, self.action_dim = "continuous", int(act_space.shape[0])
+            self.action_low, self.action_high = act_space.low, act_space.high
+        else:
+            raise InputError(f"{env_id} has action space {act_space}; supported: Discrete and a 1-D Box")
+        self.obs_dim = int(obs_space.shape[0])
+        self.gamma = gamma
+        self.training = True
+        self.obs_rms = RunningMeanStd((self.obs_dim,)) if norm_obs else None
+        self.ret_rms = RunningMeanStd() if norm_reward else None
+        self.discounted_return = np.zeros(num_envs)
+        self.episode_return = np.zeros(num_envs)
+        self.episode_length = np.zeros(num_envs, dtype=np.int64)
+        self.prev_done = np.zeros(num_envs, dtype=bool)
+
+    def reset(self) -> np.ndarray:
+        """Start every member's first episode. -> (N, obs_dim) raw observations."""
+        obs, _ = self.env.reset(seed=self.seed)  # SyncVectorEnv seeds member i with seed + i
+        self.episode_return[:] = 0.0
+        self.episode_length[:] = 0
+        self.discounted_return[:] = 0.0
+        self.prev_done[:] = False
+        return np.asarray(obs, dtype=np.float64)
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Step every member once. actions: (N,) ints or (N, action_dim) unclipped Gaussian samples."""
+        if self.action_kind == "continuous":
+            actions = np.clip(actions, self.action_low, self.action_high)
+        obs, reward, terminated, truncated, _ = self.env.step(actions)
+        reward = np.asarray(reward, dtype=np.float64)
+        terminated, truncated = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
+        reset_step = self.prev_done.copy()
+        done = terminated | truncated
+        self.prev_done = done
+
+        # Per-thread episode statistics on the raw rewards; a reset step starts the next episode.
+        live = ~reset_step
+        self.episode_return += reward * live
+        self.episode_length += live
+        episodes = [(float(self.episode_return[i]), int(self.episode_length[i]), int(i)) for i in np.flatnonzero(done)]
+        self.episode_return[done] = 0.0
+        self.episode_length[done] = 0
+
+        if self.ret_rms is not None:
+            reward = self.scale_reward(reward, done)
+        return StepResult(np.asarray(obs, dtype=np.float64), reward, terminated, truncated, reset_step, episodes)
+
+    def scale_reward(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        """r / std(discounted return), clipped; the running return restarts at every episode end."""
+        self.discounted_return = self.discounted_return * self.gamma + reward
+        if self.training:
+            self.ret_rms.update(self.discounted_return)
+        self.discounted_return[done] = 0.0
+        return np.clip(reward / np.sqrt(self.ret_rms.var + 1e-8), -self.REWARD_CLIP, self.REWARD_CLIP)
+
+    def update_obs_stats(self, obs: np.ndarray) -> None:
+        """Add a batch of raw observations (B, obs_dim) to the running statistics (while training)."""
+        if self.obs_rms is not None and self.training:
+            self.obs_rms.update(obs)
+
+    def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
+        """(..., obs_dim) raw -> normalised with the current statistics and clipped (or unchanged)."""
+        if self.obs_rms is None:
+            return obs
+        z = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)
+        return np.clip(z, -self.OBS_CLIP, self.OBS_CLIP)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The normalisation statistics as arrays, for the checkpoint."""
+        out = {}
+        for name, rms in (("obs_rms", self.obs_rms), ("ret_rms", self.ret_rms)):
+            if rms is not None:
+                out.update({f"{name}/mean": rms.mean, f"{name}/var": rms.var, f"{name}/count": np.array(rms.count)})
+        return out
+
+    def load_state_dict(self, arrays: dict[str, np.ndarray]) -> None:
+        """Restore the statistics saved by ``state_dict``; InputError when the checkpoint lacks them."""
+        for name, rms in (("obs_rms", self.obs_rms), ("ret_rms", self.ret_rms)):
+            if rms is None:
+                continue
+            if f"{name}/mean" not in arrays:
+                raise InputError(f"the checkpoint has no {name} statistics: it was trained without that normalisation")
+            if arrays[f"{name}/mean"].shape != rms.mean.shape:
+                raise InputError(
+                    f"the checkpoint's {name} has shape {arrays[f'{name}/mean'].shape}, not {rms.mean.shape}"
+                )
+            rms.mean, rms.var = arrays[f"{name}/mean"].copy(), arrays[f"{name}/var"].copy()
+            rms.count = float(arrays[f"{name}/count"])
+
+    def close(self) -> None:
+        self.env.close()

@@ -448,6 +448,20 @@ def collect(envs: Envs, model: nets.ActorCritic, rng: np.random.Generator, obs: 
     return obs, episodes
 
 
+def minibatch(seg: Trajectories, replay: ReplayBuffer | None, rng: np.random.Generator, config: Config) -> Trajectories:
+    """Sec. III-B: the latest trajectory of every thread (always, first) plus --sample past ones per thread.
+
+    The past ones are drawn before the latest is added, so they are distinct from it. -> (N, 1 + k, T, ...).
+    """
+    if replay is None:  # --buffer 0: the A2C baseline, on-policy
+        return seg
+    batch = seg
+    if replay.size:
+        batch = seg.concat(replay.sample(config.sample, rng, config.prioritized, config.temperature))
+    replay.add(seg)  # Algorithm 1: "Add the trajectory into replay buffer"
+    return batch
+
+
 def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Trajectories, config: Config) -> dict:
     """The gradients of Algorithm 1 over the whole minibatch and one RMSProp step with clipping.
 
@@ -559,12 +573,7 @@ def train(config: Config) -> dict:
             step += n * t
             log.episodes(episodes, step)
             recent.extend(e[0] for e in episodes)
-            batch = seg
-            if replay is not None:
-                # Sec. III-B: the latest trajectory is always sampled, plus --sample past ones per thread.
-                if replay.size:
-                    batch = seg.concat(replay.sample(config.sample, rng, config.prioritized, config.temperature))
-                replay.add(seg)  # Algorithm 1: "Add the trajectory into replay buffer"
+            batch = minibatch(seg, replay, rng, config)
             try:
                 stats = learn(model, opt, envs, batch, config)  # "Replay the mini-batch and update the network"
             except FloatingPointError as e:

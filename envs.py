@@ -40,7 +40,7 @@ class InputError(ValueError):
 
 def is_mujoco(env_id: str) -> bool:
     """True for the Gymnasium MuJoCo environments (Hopper-v5, ...)."""
-    spec = gym.spec(env_id)
+    spec = check_env_id(env_id)
     return isinstance(spec.entry_point, str) and "gymnasium.envs.mujoco" in spec.entry_point
 
 

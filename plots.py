@@ -1,0 +1,152 @@
+"""The paper's evaluation metric (Sec. III-C) and learning curves from run directories.
+
+Sec. III-C: "the returns of each trajectory for each thread is sorted according to the time it is
+generated. The typical running average methods is applied on the sorted reward." We sort all threads'
+episodes by the environment step at which they ended (``monitor.csv``'s ``step`` column; ties keep the
+thread order) and take the running mean over the last ``window`` episodes.
+
+    python plots.py runs/CartPole-v1__b0_s0__seed1 runs/CartPole-v1__b10_s5__seed1 -o curves.png
+
+Runs that differ only in their seed form one curve: the mean over seeds with a band of one standard
+deviation. Only ``monitor.csv`` and ``config.json`` are read, so runs made elsewhere plot too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+
+class RunDirError(ValueError):
+    """A run directory that is missing or whose files cannot be read."""
+
+
+def read_monitor(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, returns) of every finished episode of a run, sorted by the step at which it ended."""
+    path = os.path.join(run_dir, "monitor.csv")
+    if not os.path.isfile(path):
+        raise RunDirError(f"{run_dir}: no monitor.csv (is it an a2cer.py run directory?)")
+    with open(path) as f:
+        lines = f.read().splitlines()
+    try:
+        header = lines[1].split(",") if len(lines) > 1 else []
+        if not lines[0].startswith("#") or not {"r", "step"} <= set(header):
+            raise ValueError("not in the Monitor format: a #{...} line, then r,l,t,thread,step")
+        rows = np.loadtxt(lines[2:], delimiter=",", ndmin=2).reshape(-1, len(header))
+    except (ValueError, IndexError) as e:
+        raise RunDirError(f"{run_dir}: malformed monitor.csv ({e})") from None
+    steps, returns = rows[:, header.index("step")], rows[:, header.index("r")]
+    order = np.argsort(steps, kind="stable")
+    return steps[order], returns[order]
+
+
+def read_config(run_dir: str) -> dict:
+    """The ``config`` block of a run's config.json."""
+    path = os.path.join(run_dir, "config.json")
+    try:
+        with open(path) as f:
+            return json.load(f)["config"]
+    except (OSError, ValueError, KeyError) as e:
+        raise RunDirError(f"{run_dir}: cannot read config.json ({type(e).__name__}: {e})") from None
+
+
+def running_mean(returns: np.ndarray, window: int = 100) -> np.ndarray:
+    """Mean of the last ``window`` returns at each episode (fewer at the start). (E,) -> (E,)."""
+    c = np.concatenate([[0.0], np.cumsum(returns)])
+    i = np.arange(1, len(returns) + 1)
+    lo = np.maximum(0, i - window)
+    return (c[i] - c[lo]) / (i - lo)
+
+
+def steps_to_threshold(steps: np.ndarray, returns: np.ndarray, threshold: float, window: int = 100) -> float | None:
+    """The first step at which the running mean over a full window reaches ``threshold`` (None if never)."""
+    rm = running_mean(returns, window)
+    hit = np.flatnonzero((rm >= threshold) & (np.arange(len(rm)) >= window - 1))
+    return float(steps[hit[0]]) if len(hit) else None
+
+
+def label(config: dict) -> str:
+    """The paper's legend names: Baseline, Buffer size B / Sample size S, Prioritized, V-trace."""
+    if config["buffer"] == 0:
+        return "Baseline"
+    text = f"Buffer size {config['buffer']}, sample size {config['sample']}"
+    if config.get("prioritized"):
+        text += ", prioritized"
+    if config.get("correction", "none") != "none":
+        text += f", {config['correction']}"
+    return text
+
+
+def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:
+    """Run directories grouped by their config without seed, logdir and output paths; keyed by label."""
+    groups: dict[tuple, list[str]] = {}
+    names: dict[tuple, str] = {}
+    for d in run_dirs:
+        config = read_config(d)
+        key = tuple(sorted((k, str(v)) for k, v in config.items() if k not in ("seed", "logdir", "save", "quiet")))
+        groups.setdefault(key, []).append(d)
+        names[key] = f"{config['env']}: {label(config)}"
+    return {names[k]: v for k, v in groups.items()}
+
+
+def curve(run_dirs: list[str], window: int, points: int = 200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and std over seeds of the running mean, on a common grid of env steps. -> (x, mean, std)."""
+    runs = [read_monitor(d) for d in run_dirs]
+    if not all(len(steps) for steps, _ in runs):
+        raise RunDirError(
+            f"no finished episodes in {[d for d, (s, _) in zip(run_dirs, runs, strict=True) if not len(s)]}"
+        )
+    x = np.linspace(max(s[0] for s, _ in runs), min(s[-1] for s, _ in runs), points)  # where every seed has data
+    ys = []
+    for steps, returns in runs:
+        rm = running_mean(returns, window)
+        idx = np.searchsorted(steps, x, side="right") - 1
+        ys.append(np.where(idx >= 0, rm[np.maximum(idx, 0)], np.nan))
+    ys = np.array(ys)
+    return x, np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
+
+
+def plot_runs(run_dirs: list[str], out: str, window: int = 100) -> None:
+    """Learning curves of ``run_dirs`` (one curve per setting, seeds averaged) written to ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, dirs in group_runs(run_dirs).items():
+        x, mean, std = curve(dirs, window)
+        (line,) = ax.plot(x, mean, label=f"{name} ({len(dirs)} seeds)")
+        ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("Steps")
+    ax.set_ylabel(f"Reward (running mean of {window} episodes)")
+    ax.set_title("Mean over seeds, band: one standard deviation")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = f"{out}.tmp{os.getpid()}{os.path.splitext(out)[1]}"
+    fig.savefig(tmp)
+    os.replace(tmp, out)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Learning curves (the paper's Sec. III-C metric) of a2cer.py runs.")
+    parser.add_argument("runs", nargs="+", help="run directories (each with monitor.csv and config.json)")
+    parser.add_argument("-o", "--out", default="curves.png", help="figure file: .png, .svg or .pdf")
+    parser.add_argument("--window", type=int, default=100, help="running-average window in episodes")
+    args = parser.parse_args(argv)
+    try:
+        plot_runs(args.runs, args.out, args.window)
+    except RunDirError as e:
+        print(f"plots.py: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,370 @@
+"""a2cer.py: returns, V-trace, the replay buffer, the minibatch rule, the run outputs and learning."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import a2cer
+import nets
+from a2cer import Config, ReplayBuffer, Trajectories, nstep_returns, vtrace
+from envs import Envs
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+F, T = False, True
+
+
+def returns_of(rewards, values, terminated, truncated, gamma):
+    return nstep_returns(
+        np.array(rewards, float), np.array(values, float), np.array(terminated), np.array(truncated), gamma
+    )
+
+
+# --- Algorithm 1's returns against hand-worked examples --------------------------------------
+
+
+def test_returns_bootstrap_at_the_segment_end():
+    # R <- V(s_3) = 10; R2 = 1 + .5 * 10 = 6; R1 = 1 + .5 * 6 = 4; R0 = 1 + .5 * 4 = 3
+    r = returns_of([1, 1, 1], [0, 0, 0, 10], [F, F, F], [F, F, F], 0.5)
+    np.testing.assert_allclose(r, [3, 4, 6])
+
+
+def test_returns_terminal_inside_the_segment():
+    # step 1 is terminal: R1 = r1 = 2 (no bootstrap); step 2 is the NEXT_STEP reset: R2 = 0 + .5 * V(s_3) = 4
+    r = returns_of([1, 2, 0], [5, 5, 5, 8], [F, T, F], [F, F, F], 0.5)
+    np.testing.assert_allclose(r, [1 + 0.5 * 2, 2, 4])
+
+
+def test_returns_truncation_inside_the_segment_bootstraps_from_the_final_observation():
+    # step 1 hits the time limit: R1 = r1 + .5 * V(final obs) = 2 + .5 * 6 (values[2] is the final obs)
+    r = returns_of([1, 2, 0], [5, 5, 6, 8], [F, F, F], [F, T, F], 0.5)
+    np.testing.assert_allclose(r, [1 + 0.5 * 5, 5, 4])
+
+
+def test_returns_terminal_wins_over_truncation():
+    r = returns_of([1, 2], [5, 5, 6], [F, T], [F, T], 0.5)
+    np.testing.assert_allclose(r, [2, 2])
+
+
+# --- V-trace ---------------------------------------------------------------------------------
+
+
+def random_segments(rng, shape=(3, 4, 6)):
+    rewards = rng.standard_normal(shape)
+    values = rng.standard_normal((*shape[:-1], shape[-1] + 1))
+    terminated = rng.random(shape) < 0.15
+    truncated = ~terminated & (rng.random(shape) < 0.15)
+    return rewards, values, terminated, truncated
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vtrace_equals_nstep_returns_on_policy(seed):
+    rewards, values, terminated, truncated = random_segments(np.random.default_rng(seed))
+    vs, adv, rho = vtrace(rewards, values, terminated, truncated, np.zeros_like(rewards), 0.9)
+    returns = nstep_returns(rewards, values, terminated, truncated, 0.9)
+    np.testing.assert_allclose(vs, returns, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(adv, returns - values[..., :-1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(rho, 1.0)
+
+
+def test_vtrace_off_policy_by_hand():
+    # Two steps, no episode end, gamma .5; pi/mu = 0.5 at step 0 and 2 (truncated to 1) at step 1.
+    rewards, values = np.array([1.0, 2.0]), np.array([1.0, 2.0, 4.0])
+    log_ratio = np.log([0.5, 2.0])
+    vs, adv, rho = vtrace(rewards, values, np.array([F, F]), np.array([F, F]), log_ratio, 0.5)
+    d0, d1 = 0.5 * (1 + 0.5 * 2 - 1), 1.0 * (2 + 0.5 * 4 - 2)  # rho_t (r_t + gamma V_{t+1} - V_t)
+    v1 = 2 + d1
+    v0 = 1 + d0 + 0.5 * 0.5 * (v1 - 2)  # Remark 1: c_0 = 0.5
+    np.testing.assert_allclose(vs, [v0, v1])
+    np.testing.assert_allclose(adv, [1 + 0.5 * v1 - 1, 2 + 0.5 * 4 - 2])
+    np.testing.assert_allclose(rho, [0.5, 1.0])
+
+
+# --- The replay buffer (Sec. III-B) ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cartpole():
+    envs = Envs("CartPole-v1", 3, seed=0)
+    yield envs
+    envs.close()
+
+
+def tagged(envs, n, t, tag, first_return=None):
+    """One trajectory per thread whose rewards are all ``tag * 100 + thread`` (to recognise it)."""
+    traj = Trajectories.zeros(n, 1, t, envs.obs_dim, envs)
+    traj.rewards[:] = tag * 100 + np.arange(n)[:, None, None]
+    if first_return is not None:
+        traj.returns[:, 0, 0] = first_return
+    return traj
+
+
+def ids(traj):
+    return traj.rewards[:, :, 0] // 100, traj.rewards[:, :, 0] % 100  # (N, M) tags, (N, M) threads
+
+
+def test_replay_fifo_eviction(cartpole):
+    buf = ReplayBuffer(4, 3, 2, cartpole.obs_dim, cartpole)
+    for tag in range(7):
+        buf.add(tagged(cartpole, 3, 2, tag))
+    assert buf.size == 4
+    tags, _ = ids(buf.sample(4, np.random.default_rng(0), False, 1.0))
+    assert all(sorted(row) == [3, 4, 5, 6] for row in tags.tolist())  # the oldest three were dropped
+
+
+def test_replay_samples_without_replacement_from_the_own_thread(cartpole):
+    buf = ReplayBuffer(8, 3, 2, cartpole.obs_dim, cartpole)
+    for tag in range(8):
+        buf.add(tagged(cartpole, 3, 2, tag))
+    rng = np.random.default_rng(1)
+    seen = set()
+    for _ in range(50):
+        tags, threads = ids(buf.sample(5, rng, False, 1.0))
+        assert tags.shape == (3, 5)
+        np.testing.assert_array_equal(threads, np.arange(3)[:, None] * np.ones((1, 5)))  # thread separation
+        assert all(len(set(row)) == 5 for row in tags.tolist())  # no trajectory twice
+        seen.update(tags.ravel().tolist())
+    assert seen == set(range(8))
+
+
+def test_replay_gives_all_while_fewer_are_stored(cartpole):
+    buf = ReplayBuffer(10, 3, 2, cartpole.obs_dim, cartpole)
+    for tag in range(3):
+        buf.add(tagged(cartpole, 3, 2, tag))
+    tags, _ = ids(buf.sample(5, np.random.default_rng(0), True, 1.0))
+    assert tags.shape == (3, 3) and all(sorted(row) == [0, 1, 2] for row in tags.tolist())
+
+
+def sample_frequencies(buf, temperature, draws=20000):
+    rng = np.random.default_rng(2)
+    counts = np.zeros(buf.size)
+    for _ in range(draws // 3):
+        tags, _ = ids(buf.sample(1, rng, True, temperature))
+        np.add.at(counts, tags.ravel().astype(int), 1)
+    return counts / counts.sum()
+
+
+def test_prioritized_probabilities_match_the_softmax(cartpole):
+    g = np.array([1.0, 2.0, 0.0, -1.0, 2.5])
+    buf = ReplayBuffer(5, 3, 2, cartpole.obs_dim, cartpole)
+    for tag, ret in enumerate(g):
+        buf.add(tagged(cartpole, 3, 2, tag, first_return=ret))
+    p = np.exp((g - g.max()) / 1.5)
+    p /= p.sum()
+    freq = sample_frequencies(buf, 1.5)
+    # 19,998 draws: one standard error is at most sqrt(.25 / 19998) = .0035; allow 4 of them.
+    np.testing.assert_allclose(freq, p, atol=0.014)
+    np.testing.assert_allclose(sample_frequencies(buf, 1e6), np.full(5, 0.2), atol=0.014)  # huge T: uniform
+
+
+def test_minibatch_always_holds_the_latest_trajectory_first(cartpole):
+    config = Config(buffer=3, sample=2)
+    buf = ReplayBuffer(3, 3, 2, cartpole.obs_dim, cartpole)
+    rng = np.random.default_rng(0)
+    for tag in range(6):
+        latest = tagged(cartpole, 3, 2, tag)
+        tags, _ = ids(a2cer.minibatch(latest, buf, rng, config))
+        assert (tags[:, 0] == tag).all()  # Sec. III-B: the latest trajectory is always sampled
+        assert tags.shape[1] == 1 + min(tag, 2)
+        assert (tags[:, 1:] < tag).all() and (tags[:, 1:] >= tag - 3).all()  # past ones, from the last 3
+    assert a2cer.minibatch(latest, None, rng, Config()) is latest  # --buffer 0: on-policy A2C
+
+
+# --- Environments: NEXT_STEP autoreset, truncation, clipping -----------------------------------
+
+
+def test_next_step_reset_is_flagged_and_gives_reward_zero():
+    envs = Envs("CartPole-v1", 2, seed=0)
+    envs.reset()
+    for _ in range(100):
+        step = envs.step(np.zeros(2, dtype=np.int64))  # always push left: falls within ~10 steps
+        if step.terminated.any():
+            break
+    assert step.terminated.any() and not step.reset_step.any()
+    ended = step.terminated
+    assert [e[2] for e in step.episodes] == list(np.flatnonzero(ended))
+    nxt = envs.step(np.zeros(2, dtype=np.int64))
+    np.testing.assert_array_equal(nxt.reset_step, ended)
+    assert (nxt.reward[ended] == 0).all() and (np.abs(nxt.obs[ended]) <= 0.05).all()  # a fresh episode
+    envs.close()
+
+
+def test_time_limit_is_a_truncation_with_episode_stats():
+    envs = Envs("MountainCar-v0", 2, seed=0)
+    envs.reset()
+    for t in range(200):
+        step = envs.step(np.ones(2, dtype=np.int64))  # doing nothing never reaches the flag
+        assert step.truncated.all() == (t == 199) and not step.terminated.any()
+    assert sorted(step.episodes) == [(-200.0, 200, 0), (-200.0, 200, 1)]
+    envs.close()
+
+
+def test_gaussian_actions_are_clipped_before_stepping_but_stored_unclipped():
+    envs = Envs("InvertedPendulum-v5", 2, seed=0)
+    sent = []
+    real_step = envs.env.step
+    envs.env.step = lambda a: (sent.append(a.copy()), real_step(a))[1]
+    rng = np.random.default_rng(0)
+    model = nets.ActorCritic(envs.obs_dim, "continuous", envs.action_dim, rng, log_std_init=3.0)
+    seg = Trajectories.zeros(2, 1, 5, envs.obs_dim, envs)
+    a2cer.collect(envs, model, rng, envs.reset(), seg)
+    assert np.abs(seg.actions).max() > 3.0  # exp(3) = 20: samples far outside [-3, 3]
+    assert np.abs(np.array(sent)).max() <= 3.0
+    np.testing.assert_allclose(np.array(sent), np.clip(seg.actions[:, 0].transpose(1, 0, 2), -3, 3))
+    envs.close()
+
+
+def test_running_mean_std_matches_numpy_and_freezes():
+    rng = np.random.default_rng(0)
+    envs = Envs("CartPole-v1", 2, seed=0, norm_obs=True)
+    batches = [rng.normal(3.0, 2.0, (50, 4)) for _ in range(4)]
+    for b in batches:
+        envs.update_obs_stats(b)
+    allx = np.concatenate(batches)
+    np.testing.assert_allclose(envs.obs_rms.mean, allx.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(envs.obs_rms.var, allx.var(0), rtol=1e-4)
+    envs.training = False
+    envs.update_obs_stats(rng.normal(size=(50, 4)))
+    np.testing.assert_allclose(envs.obs_rms.mean, allx.mean(0), rtol=1e-5)
+    envs.close()
+
+
+# --- Runs: outputs, determinism, learning, the command line ------------------------------------
+
+
+def short_config(tmp_path, name, **kw):
+    base = dict(total_steps=4000, log_interval=10, quiet=True, logdir=str(tmp_path / name))
+    return a2cer.preset_config(kw.pop("env", "CartPole-v1"), **{**base, **kw})
+
+
+def model_arrays(path):
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files if k not in ("config",)}
+
+
+def monitor_returns(run_dir):
+    rows = open(os.path.join(run_dir, "monitor.csv")).read().splitlines()[2:]
+    return [(r.split(",")[0], r.split(",")[3], r.split(",")[4]) for r in rows]
+
+
+@pytest.mark.parametrize("replay", [{}, {"buffer": 4, "sample": 2, "prioritized": True, "correction": "vtrace"}])
+def test_same_seed_same_numbers(tmp_path, replay):
+    a = a2cer.train(short_config(tmp_path, "a", seed=3, **replay))
+    b = a2cer.train(short_config(tmp_path, "b", seed=3, **replay))
+    assert a["episodes"] > 20
+    assert monitor_returns(a["logdir"]) == monitor_returns(b["logdir"])
+    ma, mb = model_arrays(a["model"]), model_arrays(b["model"])
+    assert ma.keys() == mb.keys()
+    for k in ma:
+        np.testing.assert_array_equal(ma[k], mb[k], err_msg=k)
+    c = a2cer.train(short_config(tmp_path, "c", seed=4, **replay))
+    assert monitor_returns(c["logdir"]) != monitor_returns(a["logdir"])
+
+
+def test_cli_run_writes_the_four_outputs_and_eval_reads_them(tmp_path):
+    logdir = tmp_path / "run"
+    cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), "--env", "CartPole-v1", "--buffer", "2", "--sample", "1"]
+    cmd += ["--total-steps", "3000", "--log-interval", "20", "--logdir", str(logdir)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "preset for CartPole-v1" in out.stdout and "replay storage" in out.stdout
+    lines = (logdir / "monitor.csv").read_text().splitlines()
+    head = json.loads(lines[0][1:])
+    assert head["env_id"] == "CartPole-v1" and head["t_start"] > 1e9
+    assert lines[1] == "r,l,t,thread,step"
+    rows = [line.split(",") for line in lines[2:]]
+    assert rows and all(len(r) == 5 and float(r[0]) == int(r[1]) for r in rows)  # CartPole: return = length
+    assert {int(r[3]) for r in rows} <= set(range(8))
+    steps = [int(r[4]) for r in rows]
+    assert steps == sorted(steps) and steps[-1] <= 3000
+    progress = (logdir / "progress.csv").read_text().splitlines()
+    assert progress[0].split(",") == a2cer.PROGRESS_FIELDS
+    assert len(progress) == 1 + 3000 // 40 // 20 + 1  # every 20 updates and the last one
+    config = json.loads((logdir / "config.json").read_text())
+    assert config["config"]["buffer"] == 2 and config["config"]["nenvs"] == 8 and config["preset"]["nenvs"] == 8
+    assert {"numpy", "gymnasium", "git_commit"} <= config.keys()
+    ev = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "a2cer.py"), "--load", str(logdir / "model.npz"), "--eval", "3"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert ev.returncode == 0, ev.stderr
+    assert "over 3 episodes" in ev.stdout
+
+
+def test_learning_cartpole(tmp_path):
+    """A fixed seed and 30k steps: a random policy averages about 22, broken learning stays near it."""
+    summary = a2cer.train(short_config(tmp_path, "learn", seed=1, total_steps=30000, log_interval=1000))
+    assert summary["return_mean_100"] > 120
+
+
+def test_learning_cartpole_with_replay(tmp_path):
+    config = short_config(tmp_path, "learn", seed=1, total_steps=30000, buffer=10, sample=5, log_interval=1000)
+    assert a2cer.train(config)["return_mean_100"] > 120
+
+
+def test_mujoco_smoke(tmp_path):
+    summary = a2cer.train(short_config(tmp_path, "ip", env="InvertedPendulum-v5", total_steps=800, buffer=2, sample=1))
+    assert summary["steps"] == 800
+    config = json.load(open(os.path.join(summary["logdir"], "config.json")))["config"]
+    assert config["norm_obs"] is True  # on by default for MuJoCo
+    extra = model_arrays(summary["model"])
+    assert extra["obs_rms/mean"].shape == (4,) and np.abs(extra["obs_rms/mean"]).sum() > 0
+
+
+def run_cli(*args, cwd=None):
+    cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=cwd)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "CartPol-v1"], "unknown environment id 'CartPol-v1'; did you mean CartPole-v1"),
+        (["--buffer", "3", "--sample", "5"], "--sample 5 is larger than --buffer 3"),
+        (["--sample", "2"], "--sample 2 is larger than --buffer 0"),
+        (["--buffer", "3"], "replays nothing"),
+        (["--gamma", "1.5"], "--gamma must be in (0, 1]"),
+        (["--nenvs", "0"], "--nenvs must be positive"),
+        (["--prioritized"], "need replay"),
+        (["--load", "nope.npz"], "checkpoint nope.npz does not exist"),
+        (["--eval", "3", "--load", "nope.npz"], "checkpoint nope.npz does not exist"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, message):
+    out = run_cli(*args, "--logdir", str(tmp_path / "run"), cwd=tmp_path)
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "run").exists()
+
+
+def test_existing_logdir_is_not_overwritten(tmp_path):
+    a2cer.train(short_config(tmp_path, "run", total_steps=400))
+    before = (tmp_path / "run" / "monitor.csv").read_text()
+    out = run_cli("--env", "CartPole-v1", "--total-steps", "400", "--logdir", str(tmp_path / "run"))
+    assert out.returncode == 2 and "already holds a run" in out.stderr
+    assert (tmp_path / "run" / "monitor.csv").read_text() == before
+
+
+def test_every_config_field_has_help():
+    docs = a2cer.field_docs(Config)
+    assert set(docs) == {f for f in Config.__dataclass_fields__}
+    assert all(len(d) > 10 for d in docs.values())
+    help_text = run_cli("--help").stdout
+    for flag in ("--env", "--buffer", "--sample", "--prioritized", "--nenvs", "--nsteps", "--total-steps", "--seed"):
+        assert flag in help_text
+    for flag in ("--lr", "--gamma", "--ent-coef", "--vf-coef", "--max-grad-norm", "--hidden", "--arch", "--norm-obs"):
+        assert flag in help_text
+    for flag in ("--norm-reward", "--logdir", "--save", "--load", "--eval", "--quiet", "--correction"):
+        assert flag in help_text
+
+
+def test_explicit_flags_override_the_preset():
+    assert a2cer.preset_config("CartPole-v1").nenvs == 8
+    assert a2cer.preset_config("CartPole-v1", nenvs=4).nenvs == 4
+    assert a2cer.preset_config("Hopper-v5").nenvs == Config.nenvs

@@ -88,6 +88,8 @@ class Config:
     """shared: one trunk for policy and value (paper, Sec. II); separate: one trunk each (SB3's default)."""
     activation: Literal["tanh", "relu"] = "tanh"
     """Hidden-layer activation."""
+    dtype: Literal["float32", "float64"] = "float32"
+    """Floating-point type of the network (float32 is faster; the gradient checks run in float64)."""
     norm_obs: bool | None = None
     """Normalise observations with running statistics (default: on for MuJoCo envs, off otherwise)."""
     norm_reward: bool = False
@@ -100,6 +102,8 @@ class Config:
     """Start from this checkpoint's parameters, optimizer state and normalisation statistics."""
     overwrite: bool = False
     """Replace the outputs of an earlier run in --logdir instead of refusing."""
+    resume: bool = False
+    """Continue the run in --logdir from its last checkpoint (the CLI's --resume DIR)."""
     log_interval: int = 100
     """Updates between rows of progress.csv."""
     save_interval: int = 1000
@@ -171,6 +175,8 @@ def validate(config: Config) -> None:
         raise InputError(f"--buffer {config.buffer} with --sample 0 replays nothing: give --sample 1 or more")
     if config.buffer == 0 and (config.prioritized or config.correction != "none"):
         raise InputError("--prioritized and --correction need replay: give --buffer and --sample")
+    if config.resume and (config.overwrite or config.load):
+        raise InputError("--resume continues a run: it cannot be combined with --overwrite or --load")
     if config.correction not in ("none", "vtrace"):
         raise InputError(f"--correction must be none or vtrace, got {config.correction!r}")
 
@@ -254,6 +260,19 @@ class ReplayBuffer:
             v[:, self.pos] = getattr(traj, k)[:, 0]
         self.pos = (self.pos + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The stored trajectories and the ring position, for the checkpoint."""
+        arrays = {f"replay/{k}": v for k, v in self.data.arrays().items()}
+        return {**arrays, "replay/pos_size": np.array([self.pos, self.size])}
+
+    def load_state_dict(self, arrays: dict[str, np.ndarray]) -> None:
+        for k, v in self.data.arrays().items():
+            stored = arrays.get(f"replay/{k}")
+            if stored is None or stored.shape != v.shape:
+                raise InputError(f"the checkpoint's replay buffer does not fit this run ({k})")
+            v[...] = stored
+        self.pos, self.size = (int(x) for x in arrays["replay/pos_size"])
 
     def sample(self, k: int, rng: np.random.Generator, prioritized: bool, temperature: float) -> Trajectories:
         """k distinct stored trajectories per thread (all of them while fewer are stored). -> M = min(k, size)."""
@@ -364,21 +383,34 @@ def run_info() -> dict:
 
 
 class RunLog:
-    """The files of one run in ``logdir``, flushed as they are written."""
+    """The files of one run in ``logdir``, flushed as they are written.
 
-    def __init__(self, config: Config, preset: dict):
+    On resume the rows written after the checkpoint's step are dropped (the run repeats those steps),
+    and new rows are appended, so the files have no duplicated or missing rows.
+    """
+
+    def __init__(self, config: Config, preset: dict, resume_step: int | None = None):
         os.makedirs(config.logdir, exist_ok=True)
-        self.t_start = time.time()
         doc = {"config": dataclasses.asdict(config), "preset": preset, **run_info()}
         write_atomic(os.path.join(config.logdir, "config.json"), json.dumps(doc, indent=2) + "\n")
-        self.monitor = open(os.path.join(config.logdir, "monitor.csv"), "w")
-        self.monitor.write("#" + json.dumps({"t_start": self.t_start, "env_id": config.env}) + "\n")
-        self.monitor.write("r,l,t,thread,step\n")
-        self.progress = open(os.path.join(config.logdir, "progress.csv"), "w")
-        self.progress.write(",".join(PROGRESS_FIELDS) + "\n")
+        monitor_path = os.path.join(config.logdir, "monitor.csv")
+        progress_path = os.path.join(config.logdir, "progress.csv")
+        self.kept_returns: list[float] = []
+        if resume_step is None:
+            self.t_start = time.time()
+            header = "#" + json.dumps({"t_start": self.t_start, "env_id": config.env}) + "\nr,l,t,thread,step\n"
+            write_atomic(monitor_path, header)
+            write_atomic(progress_path, ",".join(PROGRESS_FIELDS) + "\n")
+        else:
+            monitor = keep_rows_until(monitor_path, 2, "step", resume_step)
+            keep_rows_until(progress_path, 1, "step", resume_step)
+            self.t_start = json.loads(monitor[0][1:])["t_start"]
+            self.kept_returns = [float(line.split(",")[0]) for line in monitor[2:]]
+        self.monitor = open(monitor_path, "a")
+        self.progress = open(progress_path, "a")
 
-    def episodes(self, episodes: list[tuple[float, int, int]], step: int) -> None:
-        for ret, length, thread in episodes:
+    def episodes(self, episodes: list[tuple[float, int, int, int]]) -> None:
+        for ret, length, thread, step in episodes:
             self.monitor.write(f"{ret:.6g},{length},{time.time() - self.t_start:.3f},{thread},{step}\n")
         if episodes:
             self.monitor.flush()
@@ -392,20 +424,36 @@ class RunLog:
         self.progress.close()
 
 
+def keep_rows_until(path: str, header_lines: int, column: str, last_step: int) -> list[str]:
+    """Rewrite the CSV at ``path`` (atomically) without its rows whose ``column`` is above ``last_step``."""
+    try:
+        with open(path) as f:
+            lines = f.read().splitlines()
+        col = lines[header_lines - 1].split(",").index(column)
+        kept = lines[:header_lines] + [x for x in lines[header_lines:] if int(float(x.split(",")[col])) <= last_step]
+    except (OSError, ValueError, IndexError) as e:
+        raise InputError(f"cannot resume: {path} is missing or malformed ({type(e).__name__}: {e})") from None
+    write_atomic(path, "\n".join(kept) + "\n")
+    return kept
+
+
 class ProgressLine:
     """One status line: redrawn in place on a terminal (every 0.5 s), a plain line every 10 s otherwise."""
 
-    def __init__(self, total_steps: int, quiet: bool):
-        self.total, self.quiet = total_steps, quiet
+    def __init__(self, total_steps: int, quiet: bool, start_step: int = 0):
+        self.total, self.quiet, self.start_step = total_steps, quiet, start_step
         self.tty = sys.stdout.isatty()
         self.t0 = self.last = time.time()
+
+    def steps_per_second(self, step: int) -> float:
+        return (step - self.start_step) / max(time.time() - self.t0, 1e-9)
 
     def show(self, step: int, recent: deque, force: bool = False) -> None:
         now = time.time()
         if self.quiet or not (force or now - self.last >= (0.5 if self.tty else 10.0)):
             return
         self.last = now
-        sps = step / max(now - self.t0, 1e-9)
+        sps = self.steps_per_second(step)
         mean = f"{np.mean(recent):8.2f}" if recent else "     n/a"
         eta = (self.total - step) / max(sps, 1e-9)
         line = f"step {step:>10,}/{self.total:,}  {sps:7.0f} steps/s  return(100) {mean}  ETA {eta:6.0f}s"
@@ -420,10 +468,13 @@ class ProgressLine:
 # Algorithm 1.
 
 
-def collect(envs: Envs, model: nets.ActorCritic, rng: np.random.Generator, obs: np.ndarray, seg: Trajectories):
+def collect(
+    envs: Envs, model: nets.ActorCritic, rng: np.random.Generator, obs: np.ndarray, seg: Trajectories, step_count: int
+) -> tuple[np.ndarray, list[tuple[float, int, int, int]]]:
     """Every thread acts for t_max steps ("Perform a_t according to policy pi(a_t|s_t; theta')").
 
-    Fills ``seg`` (M = 1) in place, including the returns. -> (next observations, finished episodes).
+    Fills ``seg`` (M = 1) in place, including the returns; ``step_count`` is the env steps before it.
+    -> (next observations, finished episodes as (return, length, thread, total env steps at its end)).
     """
     nsteps = seg.rewards.shape[2]
     values = np.empty((envs.num_envs, nsteps + 1))  # (N, T + 1)
@@ -433,15 +484,11 @@ def collect(envs: Envs, model: nets.ActorCritic, rng: np.random.Generator, obs: 
         dist = model.dist(head)
         actions = dist.sample(rng)
         seg.obs[:, 0, t], seg.actions[:, 0, t], seg.logp[:, 0, t] = obs, actions, dist.log_prob(actions)
-        step = envs.step(actions)  # "Receive reward r_t and new state s_{t+1}"
-        seg.rewards[:, 0, t], seg.terminated[:, 0, t], seg.truncated[:, 0, t] = (
-            step.reward,
-            step.terminated,
-            step.truncated,
-        )
-        seg.valid[:, 0, t] = ~step.reset_step
-        episodes += step.episodes
-        obs = step.obs
+        result = envs.step(actions)  # "Receive reward r_t and new state s_{t+1}"
+        seg.rewards[:, 0, t], seg.terminated[:, 0, t] = result.reward, result.terminated
+        seg.truncated[:, 0, t], seg.valid[:, 0, t] = result.truncated, ~result.reset_step
+        episodes += [(*e, step_count + (t + 1) * envs.num_envs) for e in result.episodes]
+        obs = result.obs
     seg.obs[:, 0, nsteps] = obs
     values[:, nsteps] = model.value(envs.normalize_obs(obs))  # R <- V(s_t) for non-terminal s_t
     seg.returns[:, 0] = nstep_returns(seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], envs.gamma)
@@ -497,9 +544,13 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
     return {**dataclasses.asdict(info), "grad_norm": grad_norm}
 
 
-def checkpoint_extra(config: Config, envs: Envs, rng: np.random.Generator, step: int, update: int) -> dict:
+def checkpoint_extra(
+    config: Config, envs: Envs, replay: ReplayBuffer | None, rng: np.random.Generator, step: int, update: int
+) -> dict[str, np.ndarray]:
+    """Everything besides parameters and optimizer state that a resumed run needs."""
     return {
         **envs.state_dict(),
+        **(replay.state_dict() if replay is not None else {}),
         "config": np.array(json.dumps(dataclasses.asdict(config))),
         "rng": np.array(json.dumps(rng.bit_generator.state)),
         "counters": np.array([step, update]),
@@ -511,88 +562,133 @@ def build(config: Config, rng: np.random.Generator, training: bool = True) -> tu
     envs = Envs(config.env, config.nenvs, config.seed, config.norm_obs, config.norm_reward, config.gamma)
     envs.training = training
     model = nets.ActorCritic(
-        envs.obs_dim, envs.action_kind, envs.action_dim, rng, config.hidden, config.arch, config.activation
+        envs.obs_dim,
+        envs.action_kind,
+        envs.action_dim,
+        rng,
+        config.hidden,
+        config.arch,
+        config.activation,
+        dtype=np.dtype(config.dtype),
     )
     return envs, model
 
 
-def load_into(path: str, model: nets.ActorCritic, opt: nets.RMSProp | None, envs: Envs) -> dict:
-    """Load a checkpoint into model, optimizer and env statistics; InputError saying what is wrong."""
+def read_checkpoint_config(path: str) -> dict:
+    """The config stored in an A2CER checkpoint; InputError when the file is missing or unreadable."""
     if not os.path.isfile(path):
         raise InputError(f"checkpoint {path} does not exist: give the model.npz of a finished or saved run")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return json.loads(str(data["config"]))
+    except Exception as e:  # a truncated zip, a foreign .npz, bad JSON: all mean "not our checkpoint"
+        raise InputError(f"{path} is not a readable A2CER checkpoint ({type(e).__name__}: {e})") from None
+
+
+def load_into(path: str, model: nets.ActorCritic, opt: nets.RMSProp | None, envs: Envs) -> dict[str, np.ndarray]:
+    """Load a checkpoint into model, optimizer and env statistics; -> its other arrays. InputError if unfit."""
+    stored = read_checkpoint_config(path)
+    if stored.get("env") != envs.env_id:
+        raise InputError(f"checkpoint {path} was trained on {stored.get('env')}, not {envs.env_id}")
     try:
         extra = nets.load_checkpoint(path, model, opt)
     except ValueError as e:
         raise InputError(str(e)) from None
-    stored = json.loads(str(extra["config"])) if "config" in extra else {}
-    if stored.get("env", envs.env_id) != envs.env_id:
-        raise InputError(f"checkpoint {path} was trained on {stored['env']}, not {envs.env_id}")
     envs.load_state_dict(extra)
-    return stored
+    return extra
+
+
+def prepare_logdir(config: Config) -> None:
+    """Refuse to replace an earlier run unless --overwrite (which removes its outputs) or --resume."""
+    outputs = [os.path.join(config.logdir, f) for f in ("monitor.csv", "progress.csv", "summary.json", "config.json")]
+    outputs.append(config.save)
+    if config.resume:
+        if not os.path.isfile(config.save):
+            raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save}")
+        return
+    existing = [p for p in outputs if os.path.exists(p)]
+    if existing and not config.overwrite:
+        raise InputError(
+            f"{config.logdir} already holds a run: pass --resume {config.logdir} to continue it, "
+            "--overwrite to replace it, or choose another --logdir"
+        )
+    for p in existing:
+        os.remove(p)
 
 
 def train(config: Config) -> dict:
-    """Run Algorithm 1 for ``config.total_steps`` steps; write the run outputs; return a summary dict."""
+    """Run Algorithm 1 for ``config.total_steps`` steps; write the run outputs; return a summary dict.
+
+    SIGINT and SIGTERM end the run after the current update with a checkpoint (``summary["signal"]``).
+    A non-finite loss or gradient raises FloatingPointError; the last checkpoint written stays valid.
+    """
     config = resolve(config)
     validate(config)
-    if os.path.exists(os.path.join(config.logdir, "monitor.csv")) and not config.overwrite:
-        raise InputError(f"{config.logdir} already holds a run: pass --overwrite or choose another --logdir")
+    prepare_logdir(config)
     rng = np.random.default_rng(config.seed)  # the one generator: network init, actions, replay sampling
     envs, model = build(config, rng)
     opt = nets.RMSProp(model.params, config.lr, config.rms_alpha, config.rms_eps)
-    if config.load:
-        load_into(config.load, model, opt, envs)
     n, t = config.nenvs, config.nsteps
     seg = Trajectories.zeros(n, 1, t, envs.obs_dim, envs)
     replay = ReplayBuffer(config.buffer, n, t, envs.obs_dim, envs) if config.buffer > 0 else None
+    step = update = 0
+    if config.load or config.resume:
+        extra = load_into(config.save if config.resume else config.load, model, opt, envs)
+        if config.resume:  # go on exactly where the checkpoint stopped, but for the env states
+            rng.bit_generator.state = json.loads(str(extra["rng"]))
+            step, update = (int(x) for x in extra["counters"])
+            if replay is not None:
+                replay.load_state_dict(extra)
     preset = PRESETS.get(config.env, {})
-    log = RunLog(config, preset)
-    progress = ProgressLine(config.total_steps, config.quiet)
+    log = RunLog(config, preset, resume_step=step if config.resume else None)
+    progress = ProgressLine(config.total_steps, config.quiet, step)
     if not config.quiet:
         print(f"A2CER on {config.env}: {n} threads x {t} steps, buffer {config.buffer}, sample {config.sample}")
         if preset:
             print(f"preset for {config.env}: {preset} (explicit flags override it)")
         if replay is not None:
             print(f"replay storage: {replay.data.nbytes / 2**10:,.0f} KiB, preallocated (stays flat)")
-    recent: deque = deque(maxlen=100)  # Sec. III-C: running mean over the last 100 episodes
+        if config.resume:
+            print(f"resuming {config.logdir} at step {step:,} (episodes in flight restart)")
+    recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C: mean of the last 100 episodes
     n_updates = math.ceil(config.total_steps / (n * t))
-    stop = {"signal": None}
+    stop: dict = {"signal": None}
 
     def on_signal(signum, frame):
-        stop["signal"] = signum
+        stop["signal"] = signal.Signals(signum).name
 
     old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    envs.seed = config.seed + update  # a resumed run starts fresh episodes, not the first ones again
     obs = envs.reset()
-    step = update = 0
     stats: dict = {}
     try:
-        for update in range(1, n_updates + 1):
+        while update < n_updates and stop["signal"] is None:
+            update += 1
             # Algorithm 1: "Reset gradient" / "Synchronize thread-specific parameters" - the threads share
             # one network, and learn() computes the gradients afresh, so there is nothing to reset or copy.
-            obs, episodes = collect(envs, model, rng, obs, seg)
+            obs, episodes = collect(envs, model, rng, obs, seg, step)
             step += n * t
-            log.episodes(episodes, step)
+            log.episodes(episodes)
             recent.extend(e[0] for e in episodes)
             batch = minibatch(seg, replay, rng, config)
             try:
                 stats = learn(model, opt, envs, batch, config)  # "Replay the mini-batch and update the network"
             except FloatingPointError as e:
-                raise FloatingPointError(f"training diverged at update {update} (step {step}): {e}") from None
+                kept = f"the last good checkpoint is {config.save}" if os.path.exists(config.save) else "none saved"
+                raise FloatingPointError(f"training diverged at update {update} (step {step:,}): {e}; {kept}") from None
             envs.update_obs_stats(seg.obs[:, 0, :-1].reshape(-1, envs.obs_dim))
             if update % config.log_interval == 0 or update == n_updates:
-                log.row(progress_row(step, update, progress.t0, recent, stats))
+                log.row(progress_row(step, update, progress, recent, stats))
             if update % config.save_interval == 0:
-                nets.save_checkpoint(config.save, model, opt, checkpoint_extra(config, envs, rng, step, update))
+                nets.save_checkpoint(config.save, model, opt, checkpoint_extra(config, envs, replay, rng, step, update))
             progress.show(step, recent, force=update == n_updates)
-            if stop["signal"] is not None:
-                break
+        nets.save_checkpoint(config.save, model, opt, checkpoint_extra(config, envs, replay, rng, step, update))
     finally:
         for s, h in old_handlers.items():
             signal.signal(s, h)
         log.close()
         envs.close()
         progress.done()
-    nets.save_checkpoint(config.save, model, opt, checkpoint_extra(config, envs, rng, step, update))
     summary = {
         "env": config.env,
         "logdir": config.logdir,
@@ -603,20 +699,25 @@ def train(config: Config) -> dict:
         "return_mean_100": float(np.mean(recent)) if recent else None,
         "seconds": time.time() - progress.t0,
         "interrupted": stop["signal"] is not None,
+        "signal": stop["signal"],
     }
     write_atomic(os.path.join(config.logdir, "summary.json"), json.dumps(summary, indent=2) + "\n")
     if not config.quiet:
-        print(f"done: {step:,} steps, mean return of the last 100 episodes {summary['return_mean_100']}")
-        print(f"outputs in {config.logdir}")
+        if stop["signal"]:
+            print(f"stopped by {stop['signal']} at step {step:,}: checkpoint {config.save}, logs flushed")
+            print(f"continue with: python a2cer.py --resume {config.logdir}")
+        else:
+            print(f"done: {step:,} steps, mean return of the last 100 episodes {summary['return_mean_100']}")
+            print(f"outputs in {config.logdir}")
     return summary
 
 
-def progress_row(step: int, update: int, t0: float, recent: deque, stats: dict) -> dict:
+def progress_row(step: int, update: int, progress: ProgressLine, recent: deque, stats: dict) -> dict:
     r = np.array(recent) if recent else np.array([np.nan])
     return {
         "step": step,
         "updates": update,
-        "fps": step / max(time.time() - t0, 1e-9),
+        "fps": progress.steps_per_second(step),
         "return_mean": r.mean(),
         "return_median": np.median(r),
         "return_min": r.min(),
@@ -631,17 +732,11 @@ def evaluate(path: str, episodes: int, seed: int = 0, env: str | None = None) ->
     Normalisation statistics are the checkpoint's, frozen. Each of up to 16 parallel envs runs a
     fixed quota of episodes, so short episodes are not over-represented.
     """
-    if not os.path.isfile(path):
-        raise InputError(f"checkpoint {path} does not exist: give the model.npz of a finished or saved run")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            stored = json.loads(str(data["config"]))
-    except Exception as e:
-        raise InputError(f"{path} is not a readable A2CER checkpoint ({type(e).__name__}: {e})") from None
+    stored = read_checkpoint_config(path)
     if env is not None and env != stored["env"]:
         raise InputError(f"checkpoint {path} was trained on {stored['env']}, not {env}")
     n = min(episodes, 16)
-    config = dataclasses.replace(Config(**{**stored, "hidden": tuple(stored["hidden"])}), nenvs=n, seed=seed)
+    config = config_from_dict(stored, nenvs=n, seed=seed)
     envs, model = build(config, np.random.default_rng(seed), training=False)
     load_into(path, model, None, envs)
     quota = np.array([episodes // n + (i < episodes % n) for i in range(n)])
@@ -683,6 +778,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     docs, hints, defaults = field_docs(Config), typing.get_type_hints(Config), Config()
     for f in dataclasses.fields(Config):
+        if f.name == "resume":
+            continue  # --resume DIR, below
         flag, hint, default = f"--{f.name.replace('_', '-')}", hints[f.name], getattr(defaults, f.name)
         kw: dict = {"help": docs[f.name], "default": argparse.SUPPRESS}
         if f.name != "env":
@@ -696,6 +793,7 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             kw["type"] = type(default)
         parser.add_argument(flag, **kw)
+    parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     parser.add_argument(
         "--eval",
         type=int,
@@ -705,14 +803,43 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+RESUME_OVERRIDES = {"total_steps", "quiet", "log_interval", "save_interval"}
+
+
+def config_from_dict(stored: dict, **overrides) -> Config:
+    """A Config from a config.json or checkpoint dict (lists back to tuples), with ``overrides``."""
+    known = {f.name for f in dataclasses.fields(Config)}
+    values = {k: v for k, v in stored.items() if k in known}
+    values["hidden"] = tuple(values.get("hidden", Config.hidden))
+    return Config(**{**values, **overrides})
+
+
+def resume_config(logdir: str, **overrides) -> Config:
+    """The settings of the run in ``logdir``, to continue it (only RESUME_OVERRIDES may change)."""
+    unknown = set(overrides) - RESUME_OVERRIDES
+    if unknown:
+        flags = ", ".join(sorted(f"--{k.replace('_', '-')}" for k in unknown))
+        raise InputError(f"--resume keeps the run's settings; {flags} cannot change (only --total-steps may)")
+    path = os.path.join(logdir, "config.json")
+    try:
+        with open(path) as f:
+            stored = json.load(f)["config"]
+    except (OSError, ValueError, KeyError) as e:
+        raise InputError(f"cannot resume {logdir}: no readable config.json ({type(e).__name__}: {e})") from None
+    return config_from_dict(stored, **overrides, resume=True, overwrite=False, load="")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = vars(build_parser().parse_args(argv))
-    episodes = args.pop("eval", None)
+    episodes, resume_dir = args.pop("eval", None), args.pop("resume", None)
     env_given = "env" in args
     if "hidden" in args:
         args["hidden"] = tuple(args["hidden"])
     try:
-        config = preset_config(args.pop("env", Config.env), **args)
+        if resume_dir is not None:
+            config = resume_config(resume_dir, **args)
+        else:
+            config = preset_config(args.pop("env", Config.env), **args)
         if episodes is not None:
             if episodes < 1:
                 raise InputError(f"--eval needs 1 or more episodes, got {episodes}")
@@ -727,7 +854,7 @@ def main(argv: list[str] | None = None) -> int:
     except FloatingPointError as e:
         print(f"a2cer.py: {e}", file=sys.stderr)
         return 1
-    return 130 if summary["interrupted"] else 0
+    return 128 + signal.Signals[summary["signal"]].value if summary["signal"] else 0
 
 
 if __name__ == "__main__":

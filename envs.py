@@ -211,6 +211,8 @@ class Envs:
 
     def load_state_dict(self, arrays: dict[str, np.ndarray]) -> None:
         """Restore the statistics saved by ``state_dict``; InputError when the checkpoint lacks them."""
+        if self.obs_rms is None and "obs_rms/mean" in arrays:
+            raise InputError("the checkpoint was trained with --norm-obs: pass --norm-obs to use it")
         for name, rms in (("obs_rms", self.obs_rms), ("ret_rms", self.ret_rms)):
             if rms is None:
                 continue

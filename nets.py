@@ -325,6 +325,12 @@ def a2c_loss(
 
     obs: (B, obs_dim), actions: (B,) or (B, D), returns / advantages / weights: (B,).
     """
+    cast = model.dtype.type
+    returns = returns.astype(cast, copy=False)  # compute in the model's dtype (float32 is faster)
+    advantages = None if advantages is None else advantages.astype(cast, copy=False)
+    weights = None if weights is None else weights.astype(cast, copy=False)
+    if model.action_kind == "continuous":
+        actions = actions.astype(cast, copy=False)
     head, values = model.forward(obs)
     dist = model.dist(head)
     if advantages is None:
@@ -398,7 +404,13 @@ class RMSProp:
 
 
 def save_checkpoint(path: str, model: ActorCritic, opt: RMSProp, extra: dict[str, np.ndarray] | None = None) -> None:
-    """Write ``model`` and ``opt`` (and ``extra`` arrays) to ``path`` atomically: temp file, then rename."""
+    """Write ``model`` and ``opt`` (and ``extra`` arrays) to ``path`` atomically: temp file, then rename.
+
+    Raises FloatingPointError, writing nothing, when a parameter is not finite.
+    """
+    for k, v in model.params.items():
+        if not np.isfinite(v).all():
+            raise FloatingPointError(f"parameter {k} is not finite: checkpoint not written")
     arrays = {f"param/{k}": v for k, v in model.params.items()}
     arrays.update({f"rmsprop/{k}": v for k, v in opt.state.items()})
     arrays.update(extra or {})

@@ -210,7 +210,7 @@ def test_gaussian_actions_are_clipped_before_stepping_but_stored_unclipped():
     rng = np.random.default_rng(0)
     model = nets.ActorCritic(envs.obs_dim, "continuous", envs.action_dim, rng, log_std_init=3.0)
     seg = Trajectories.zeros(2, 1, 5, envs.obs_dim, envs)
-    a2cer.collect(envs, model, rng, envs.reset(), seg)
+    a2cer.collect(envs, model, rng, envs.reset(), seg, 0)
     assert np.abs(seg.actions).max() > 3.0  # exp(3) = 20: samples far outside [-3, 3]
     assert np.abs(np.array(sent)).max() <= 3.0
     np.testing.assert_allclose(np.array(sent), np.clip(seg.actions[:, 0].transpose(1, 0, 2), -3, 3))

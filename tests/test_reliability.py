@@ -1,0 +1,195 @@
+"""Bad input, interruptions, resume, divergence: nothing a user did or suffered costs them a run."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import a2cer
+import nets
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TOTAL = 40_000  # CartPole preset: 8 threads x 5 steps = 40 steps an update, so 1,000 updates
+
+
+def cli(*args, cwd=None, wait=True):
+    cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), *args]
+    if not wait:
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd)
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    logdir = tmp_path_factory.mktemp("runs") / "done"
+    a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=800, quiet=True, logdir=str(logdir)))
+    return logdir
+
+
+def assert_one_line_error(out, message):
+    assert out.returncode == 2, (out.returncode, out.stderr)
+    assert message in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def broken_copies(finished_run, tmp_path):
+    good = (finished_run / "model.npz").read_bytes()
+    (tmp_path / "truncated.npz").write_bytes(good[: len(good) // 2])
+    (tmp_path / "corrupt.npz").write_bytes(b"PK\x03\x04" + bytes(range(256)) * 8)
+    np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
+    return tmp_path
+
+
+@pytest.mark.parametrize("name", ["truncated", "corrupt", "foreign"])
+@pytest.mark.parametrize("mode", ["--load", "--eval"])
+def test_unreadable_checkpoints_are_refused(finished_run, tmp_path, name, mode):
+    path = str(broken_copies(finished_run, tmp_path) / f"{name}.npz")
+    args = ["--load", path, "--eval", "2"] if mode == "--eval" else ["--load", path]
+    out = cli(*args, "--logdir", str(tmp_path / "new"))
+    assert_one_line_error(out, "is not a readable A2CER checkpoint")
+    assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "MountainCar-v0"], "was trained on CartPole-v1, not MountainCar-v0"),
+        (["--hidden", "32"], "but this network needs"),
+        (["--arch", "shared"], "saved from another network"),
+        (["--norm-obs"], "has no obs_rms statistics"),
+    ],
+)
+def test_mismatched_checkpoint_is_refused(finished_run, tmp_path, args, message):
+    out = cli("--load", str(finished_run / "model.npz"), *args, "--logdir", str(tmp_path / "new"))
+    assert_one_line_error(out, message)
+    assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--temperature", "0", "--buffer", "2", "--sample", "1", "--prioritized"], "--temperature must be positive"),
+        (["--lr", "-1"], "--lr must be positive"),
+        (["--total-steps", "0"], "--total-steps must be positive"),
+        (["--hidden", "64", "0"], "--hidden needs one or more positive sizes"),
+        (["--buffer", "-1"], "--buffer must be 0 or more"),
+        (["--eval", "0"], "--eval needs 1 or more episodes"),
+    ],
+)
+def test_out_of_range_flags(tmp_path, args, message):
+    out = cli(*args, "--logdir", str(tmp_path / "new"))
+    assert_one_line_error(out, message)
+    assert not (tmp_path / "new").exists()
+
+
+def test_resume_errors(finished_run, tmp_path):
+    assert_one_line_error(cli("--resume", str(tmp_path / "nothing")), "no readable config.json")
+    assert_one_line_error(cli("--resume", str(finished_run), "--nenvs", "4"), "--nenvs cannot change")
+    run = tmp_path / "nockpt"
+    run.mkdir()
+    (run / "config.json").write_text((finished_run / "config.json").read_text())
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["config"].update(logdir=str(run), save=str(run / "model.npz"))
+    (run / "config.json").write_text(json.dumps(cfg))
+    assert_one_line_error(cli("--resume", str(run)), "has no checkpoint")
+
+
+def test_overwrite_replaces_a_run(finished_run, tmp_path):
+    logdir = tmp_path / "run"
+    a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, quiet=True, logdir=str(logdir)))
+    a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=800, quiet=True, logdir=str(logdir), overwrite=True))
+    rows = (logdir / "progress.csv").read_text().splitlines()
+    assert json.loads((logdir / "summary.json").read_text())["steps"] == 800
+    assert rows[-1].startswith("800,") and len(rows) == 2  # header and the final row, nothing of the old run
+
+
+def read_csv(path, header_lines):
+    lines = path.read_text().splitlines()
+    return [line.split(",") for line in lines[header_lines:]]
+
+
+def check_logs_complete(logdir, total, log_interval, nenvs):
+    """progress.csv has exactly one row per log interval; monitor.csv no duplicated or impossible rows."""
+    steps = [int(float(r[0])) for r in read_csv(logdir / "progress.csv", 1)]
+    per_row = log_interval * 40
+    assert steps == list(range(per_row, total + 1, per_row))
+    monitor = read_csv(logdir / "monitor.csv", 2)
+    ends = [(int(r[4]), int(r[3])) for r in monitor]
+    assert ends == sorted(ends) and len(set(ends)) == len(ends)  # in order, no (step, thread) twice
+    for thread in range(nenvs):
+        lengths = np.array([int(r[1]) for r in monitor if int(r[3]) == thread])
+        thread_steps = np.array([int(r[4]) for r in monitor if int(r[3]) == thread])
+        assert (np.cumsum(lengths) <= thread_steps / nenvs).all()  # no episode counted twice
+    return monitor
+
+
+def wait_for_rows(path, rows, proc, timeout=120):
+    start = time.time()
+    while time.time() - start < timeout and proc.poll() is None:
+        if path.exists() and len(path.read_text().splitlines()) > rows:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path} never got {rows} rows (exit {proc.poll()})")
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])
+def test_interrupt_then_resume(tmp_path, how):
+    logdir = tmp_path / "run"
+    flags = ["--env", "CartPole-v1", "--buffer", "4", "--sample", "2", "--total-steps", str(TOTAL)]
+    flags += ["--log-interval", "25", "--save-interval", "100", "--logdir", str(logdir)]
+    proc = cli(*flags, wait=False)
+    wait_for_rows(logdir / "progress.csv", 10, proc)  # past the first checkpoint (update 100 = row 4)
+    proc.send_signal(how)
+    out, err = proc.communicate(timeout=60)
+    if how == signal.SIGTERM:
+        assert proc.returncode == 128 + signal.SIGTERM, err
+        assert "stopped by SIGTERM" in out and f"--resume {logdir}" in out
+        summary = json.loads((logdir / "summary.json").read_text())
+        assert summary["interrupted"] and summary["steps"] < TOTAL
+        with np.load(logdir / "model.npz") as data:
+            assert data["counters"][0] == summary["steps"]  # the checkpoint holds the last update
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    before = (logdir / "monitor.csv").read_text().splitlines()
+    with np.load(logdir / "model.npz") as data:
+        ckpt_step = int(data["counters"][0])
+    resumed = cli("--resume", str(logdir))
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming {logdir} at step {ckpt_step:,}" in resumed.stdout
+    assert json.loads((logdir / "summary.json").read_text())["steps"] == TOTAL
+    monitor = check_logs_complete(logdir, TOTAL, 25, 8)
+    kept = [line for line in before[2:] if int(line.split(",")[4]) <= ckpt_step]
+    after = (logdir / "monitor.csv").read_text().splitlines()
+    assert after[: 2 + len(kept)] == before[:2] + kept  # the rows up to the checkpoint are untouched
+    assert int(monitor[-1][4]) > ckpt_step  # and episodes after it were appended
+    ev = cli("--load", str(logdir / "model.npz"), "--eval", "2")
+    assert ev.returncode == 0, ev.stderr
+
+
+def test_divergence_stops_cleanly_and_keeps_the_last_good_checkpoint(tmp_path):
+    logdir = tmp_path / "run"
+    out = cli("--env", "CartPole-v1", "--lr", "1e30", "--save-interval", "1", "--logdir", str(logdir))
+    assert out.returncode == 1, out.stderr
+    assert "training diverged at update" in out.stderr and "the last good checkpoint is" in out.stderr
+    assert "Traceback" not in out.stderr
+    diverged_at = int(out.stderr.split("at update ")[1].split()[0])
+    model = nets.ActorCritic(4, "discrete", 2, np.random.default_rng(0), dtype=np.float32)
+    nets.load_checkpoint(str(logdir / "model.npz"), model)
+    assert all(np.isfinite(p).all() for p in model.params.values())
+    with np.load(logdir / "model.npz") as data:
+        assert data["counters"][1] < diverged_at
+    assert not (logdir / "summary.json").exists()
+    assert [p.name for p in logdir.iterdir() if ".tmp" in p.name] == []
+
+
+def test_nothing_non_finite_is_saved(tmp_path):
+    model = nets.ActorCritic(2, "discrete", 2, np.random.default_rng(0))
+    model.params["v_head.W"][0, 0] = np.nan
+    with pytest.raises(FloatingPointError, match="v_head.W is not finite"):
+        nets.save_checkpoint(str(tmp_path / "m.npz"), model, nets.RMSProp(model.params))
+    assert list(tmp_path.iterdir()) == []

@@ -22,13 +22,20 @@ Importable as well as runnable:
 
 from __future__ import annotations
 
+import os
+
+# The networks are small: BLAS threads cost more in synchronisation than they bring (bench.py measured
+# replay training about 2.8x faster with one thread on 2 cores). This must run before NumPy loads its
+# BLAS; a value set in the environment wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import ast
 import dataclasses
 import inspect
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -70,8 +77,12 @@ class Config:
     """Seed of the network, the action sampling, replay sampling and the environments (member i: seed + i)."""
     lr: float = 7e-4
     """RMSProp learning rate."""
+    lr_schedule: Literal["constant", "linear"] = "constant"
+    """constant, or linear decay from --lr to 0 over --total-steps (as Stable-Baselines3's lin_ schedules)."""
     gamma: float = 0.99
     """Discount factor."""
+    gae_lambda: float = 1.0
+    """GAE(lambda) for the returns and advantages; 1 is Algorithm 1's n-step returns."""
     ent_coef: float = 0.01
     """Weight of the entropy bonus in the loss."""
     vf_coef: float = 0.5
@@ -82,6 +93,8 @@ class Config:
     """RMSProp smoothing constant alpha."""
     rms_eps: float = 1e-5
     """RMSProp epsilon (added outside the square root, as in PyTorch)."""
+    log_std_init: float = 0.0
+    """Initial log standard deviation of the Gaussian policy (continuous actions)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes of each trunk."""
     arch: Literal["shared", "separate"] = "separate"
@@ -160,6 +173,8 @@ def validate(config: Config) -> None:
     for name in ("buffer", "sample", "ent_coef", "vf_coef"):
         if getattr(config, name) < 0:
             raise InputError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(config, name)}")
+    if not 0 <= config.gae_lambda <= 1:
+        raise InputError(f"--gae-lambda must be in [0, 1], got {config.gae_lambda}")
     if not 0 < config.gamma <= 1:
         raise InputError(f"--gamma must be in (0, 1], got {config.gamma}")
     if not 0 <= config.rms_alpha < 1:
@@ -292,17 +307,26 @@ class ReplayBuffer:
 
 
 def nstep_returns(
-    rewards: np.ndarray, values: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, gamma: float
+    rewards: np.ndarray,
+    values: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    gamma: float,
+    lam: float = 1.0,
 ) -> np.ndarray:
     """Algorithm 1's returns: R <- V(s_t) (0 at a terminal), then R <- r_i + gamma R for i = t-1 .. t_start.
 
     Within a segment an episode end cuts the recursion: after a terminal R = 0, after a time limit
-    R = V(final obs), which under NEXT_STEP autoreset is ``values[..., i + 1]``.
+    R = V(final obs), which under NEXT_STEP autoreset is ``values[..., i + 1]``. With ``lam`` < 1 these
+    are the lambda-returns R <- r_i + gamma ((1 - lam) V(s_{i+1}) + lam R), whose advantages R - V are
+    GAE(lambda) (Schulman et al. 2016); ``lam`` = 1 is exactly Algorithm 1.
     rewards, terminated, truncated: (..., T); values: (..., T + 1) -> returns (..., T).
     """
     returns = np.empty_like(rewards)
     ret = values[..., -1]  # R <- V(s_t) at the segment end
     for i in reversed(range(rewards.shape[-1])):  # a loop over the t_max steps, vectorised over threads
+        if lam != 1.0:
+            ret = lam * ret + (1.0 - lam) * values[..., i + 1]
         ret = np.where(terminated[..., i], 0.0, np.where(truncated[..., i], values[..., i + 1], ret))
         ret = rewards[..., i] + gamma * ret  # Algorithm 1: R <- r_i + gamma R
         returns[..., i] = ret
@@ -469,19 +493,24 @@ class ProgressLine:
 
 
 def collect(
-    envs: Envs, model: nets.ActorCritic, rng: np.random.Generator, obs: np.ndarray, seg: Trajectories, step_count: int
+    envs: Envs,
+    model: nets.ActorCritic,
+    rng: np.random.Generator,
+    obs: np.ndarray,
+    seg: Trajectories,
+    step_count: int,
+    config: Config,
 ) -> tuple[np.ndarray, list[tuple[float, int, int, int]]]:
     """Every thread acts for t_max steps ("Perform a_t according to policy pi(a_t|s_t; theta')").
 
-    Fills ``seg`` (M = 1) in place, including the returns; ``step_count`` is the env steps before it.
+    Fills ``seg`` (M = 1) in place, including the returns (with ``config.gamma`` and ``gae_lambda``);
+    ``step_count`` is the env steps before it.
     -> (next observations, finished episodes as (return, length, thread, total env steps at its end)).
     """
     nsteps = seg.rewards.shape[2]
-    values = np.empty((envs.num_envs, nsteps + 1))  # (N, T + 1)
     episodes = []
     for t in range(nsteps):
-        head, values[:, t] = model.forward(envs.normalize_obs(obs))
-        dist = model.dist(head)
+        dist = model.dist(model.policy(envs.normalize_obs(obs)))  # acting needs only the policy head
         actions = dist.sample(rng)
         seg.obs[:, 0, t], seg.actions[:, 0, t], seg.logp[:, 0, t] = obs, actions, dist.log_prob(actions)
         result = envs.step(actions)  # "Receive reward r_t and new state s_{t+1}"
@@ -490,8 +519,11 @@ def collect(
         episodes += [(*e, step_count + (t + 1) * envs.num_envs) for e in result.episodes]
         obs = result.obs
     seg.obs[:, 0, nsteps] = obs
-    values[:, nsteps] = model.value(envs.normalize_obs(obs))  # R <- V(s_t) for non-terminal s_t
-    seg.returns[:, 0] = nstep_returns(seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], envs.gamma)
+    # V(s_0..s_t) in one batch: R <- V(s_t) at the end, and V(final obs) where a time limit cut an episode.
+    values = model.value(envs.normalize_obs(seg.obs[:, 0]).reshape(-1, envs.obs_dim)).reshape(-1, nsteps + 1)
+    seg.returns[:, 0] = nstep_returns(
+        seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], config.gamma, config.gae_lambda
+    )
     return obs, episodes
 
 
@@ -507,6 +539,13 @@ def minibatch(seg: Trajectories, replay: ReplayBuffer | None, rng: np.random.Gen
         batch = seg.concat(replay.sample(config.sample, rng, config.prioritized, config.temperature))
     replay.add(seg)  # Algorithm 1: "Add the trajectory into replay buffer"
     return batch
+
+
+def learning_rate(config: Config, update: int, n_updates: int) -> float:
+    """--lr for update ``update`` (1-based) of ``n_updates``: constant, or scaled by the fraction left."""
+    if config.lr_schedule == "linear":
+        return config.lr * (1.0 - (update - 1) / n_updates)
+    return config.lr
 
 
 def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Trajectories, config: Config) -> dict:
@@ -537,10 +576,11 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
         vf_coef=config.vf_coef,
         ent_coef=config.ent_coef,
     )
-    grad_norm = nets.clip_grad_norm(model.grads, config.max_grad_norm)
+    flat_grads = {"all": model.flat_grads}  # every gradient, as one vector (ActorCritic.pack)
+    grad_norm = nets.clip_grad_norm(flat_grads, config.max_grad_norm)
     if not (math.isfinite(info.loss) and math.isfinite(grad_norm)):
         raise FloatingPointError(f"non-finite loss {info.loss} or gradient norm {grad_norm}")
-    opt.step(model.grads)
+    opt.step(flat_grads)
     return {**dataclasses.asdict(info), "grad_norm": grad_norm}
 
 
@@ -569,9 +609,15 @@ def build(config: Config, rng: np.random.Generator, training: bool = True) -> tu
         config.hidden,
         config.arch,
         config.activation,
+        log_std_init=config.log_std_init,
         dtype=np.dtype(config.dtype),
     )
     return envs, model
+
+
+def make_optimizer(model: nets.ActorCritic, config: Config) -> nets.RMSProp:
+    """RMSProp over the model's one flat parameter vector (ActorCritic.pack)."""
+    return nets.RMSProp({"all": model.flat_params}, config.lr, config.rms_alpha, config.rms_eps)
 
 
 def read_checkpoint_config(path: str) -> dict:
@@ -627,7 +673,7 @@ def train(config: Config) -> dict:
     prepare_logdir(config)
     rng = np.random.default_rng(config.seed)  # the one generator: network init, actions, replay sampling
     envs, model = build(config, rng)
-    opt = nets.RMSProp(model.params, config.lr, config.rms_alpha, config.rms_eps)
+    opt = make_optimizer(model, config)
     n, t = config.nenvs, config.nsteps
     seg = Trajectories.zeros(n, 1, t, envs.obs_dim, envs)
     replay = ReplayBuffer(config.buffer, n, t, envs.obs_dim, envs) if config.buffer > 0 else None
@@ -666,11 +712,12 @@ def train(config: Config) -> dict:
             update += 1
             # Algorithm 1: "Reset gradient" / "Synchronize thread-specific parameters" - the threads share
             # one network, and learn() computes the gradients afresh, so there is nothing to reset or copy.
-            obs, episodes = collect(envs, model, rng, obs, seg, step)
+            obs, episodes = collect(envs, model, rng, obs, seg, step, config)
             step += n * t
             log.episodes(episodes)
             recent.extend(e[0] for e in episodes)
             batch = minibatch(seg, replay, rng, config)
+            opt.lr = learning_rate(config, update, n_updates)
             try:
                 stats = learn(model, opt, envs, batch, config)  # "Replay the mini-batch and update the network"
             except FloatingPointError as e:

@@ -106,16 +106,21 @@ class MLP:
     ):
         gains = gains or [np.sqrt(2.0)] * (len(sizes) - 1)
         self.layers: list = []
-        self.params: dict[str, np.ndarray] = {}
-        self.grads: dict[str, np.ndarray] = {}
+        self.linears: list[Linear] = []
         for i, (n_in, n_out, gain) in enumerate(zip(sizes[:-1], sizes[1:], gains, strict=True)):
             linear = Linear(n_in, n_out, gain, rng, dtype)
             self.layers.append(linear)
-            for k in linear.params:
-                self.params[f"{i}.{k}"] = linear.params[k]
-                self.grads[f"{i}.{k}"] = linear.grads[k]
+            self.linears.append(linear)
             if final_act or i < len(sizes) - 2:
                 self.layers.append(ACTIVATIONS[activation]())
+
+    @property
+    def params(self) -> dict[str, np.ndarray]:
+        return {f"{i}.{k}": v for i, linear in enumerate(self.linears) for k, v in linear.params.items()}
+
+    @property
+    def grads(self) -> dict[str, np.ndarray]:
+        return {f"{i}.{k}": v for i, linear in enumerate(self.linears) for k, v in linear.grads.items()}
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         for layer in self.layers:
@@ -139,8 +144,10 @@ class Categorical:
 
     def __init__(self, logits: np.ndarray):
         z = logits - logits.max(axis=1, keepdims=True)  # stable log-softmax
-        self.logp_all = z - np.log(np.exp(z).sum(axis=1, keepdims=True))  # (B, K)
-        self.probs = np.exp(self.logp_all)  # (B, K)
+        e = np.exp(z)
+        total = e.sum(axis=1, keepdims=True)
+        self.logp_all = z - np.log(total)  # (B, K)
+        self.probs = e / total  # (B, K)
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         """One action per row by inverting the CDF with a uniform draw from ``rng``. -> (B,) int64."""
@@ -152,7 +159,7 @@ class Categorical:
         return self.probs.argmax(axis=1)
 
     def log_prob(self, actions: np.ndarray) -> np.ndarray:
-        return np.take_along_axis(self.logp_all, actions[:, None].astype(np.intp), axis=1)[:, 0]
+        return self.logp_all[np.arange(len(actions)), actions]
 
     def entropy(self) -> np.ndarray:
         return -(self.probs * self.logp_all).sum(axis=1)
@@ -160,7 +167,7 @@ class Categorical:
     def log_prob_grad(self, actions: np.ndarray) -> np.ndarray:
         """d log pi(a|s) / d logits = onehot(a) - p. -> (B, K)."""
         g = -self.probs
-        g[np.arange(len(actions)), actions.astype(np.intp)] += 1.0
+        g[np.arange(len(actions)), actions] += 1.0
         return g
 
     def entropy_grad(self) -> np.ndarray:
@@ -245,20 +252,36 @@ class ActorCritic:
         self.pi_head = Linear(feat, action_dim, 0.01, rng, dtype)
         self.v_head = Linear(feat, 1, 1.0, rng, dtype)
 
-        parts = {"pi_head": self.pi_head, "v_head": self.v_head}
-        if arch == "shared":
-            parts["trunk"] = self.pi_trunk
-        else:
-            parts.update(pi_trunk=self.pi_trunk, v_trunk=self.v_trunk)
-        self.params: dict[str, np.ndarray] = {}
-        self.grads: dict[str, np.ndarray] = {}
-        for name, part in parts.items():
-            for k in part.params:
-                self.params[f"{name}.{k}"] = part.params[k]
-                self.grads[f"{name}.{k}"] = part.grads[k]
+        layers = {"pi_head": self.pi_head, "v_head": self.v_head}
+        trunks = {"trunk": self.pi_trunk} if arch == "shared" else {"pi_trunk": self.pi_trunk, "v_trunk": self.v_trunk}
+        for name, mlp in trunks.items():
+            layers.update({f"{name}.{i}": linear for i, linear in enumerate(mlp.linears)})
+        self.pack(layers, action_dim if action_kind == "continuous" else 0)
         if action_kind == "continuous":
-            self.params["log_std"] = np.full(action_dim, log_std_init, dtype=dtype)
-            self.grads["log_std"] = np.zeros(action_dim, dtype=dtype)
+            self.params["log_std"][...] = log_std_init
+
+    def pack(self, layers: dict[str, Linear], n_log_std: int) -> None:
+        """Put all parameters in one contiguous vector ``flat_params`` (gradients: ``flat_grads``).
+
+        ``params`` and ``grads`` (keyed ``"<layer>.W"`` etc.) and the layers' own dicts become views
+        into the two vectors, so RMSProp and clipping run as a few NumPy calls on two vectors instead
+        of a few per parameter (bench.py: the optimizer's share of an update drops several-fold).
+        """
+        named = [(f"{name}.{k}", layer, k) for name, layer in layers.items() for k in layer.params]
+        size = sum(layer.params[k].size for _, layer, k in named) + n_log_std
+        self.flat_params = np.zeros(size, dtype=self.dtype)
+        self.flat_grads = np.zeros(size, dtype=self.dtype)
+        self.params, self.grads = {}, {}
+        offset = 0
+        for name, layer, k in named:
+            shape, n = layer.params[k].shape, layer.params[k].size
+            self.flat_params[offset : offset + n] = layer.params[k].ravel()
+            layer.params[k] = self.params[name] = self.flat_params[offset : offset + n].reshape(shape)
+            layer.grads[k] = self.grads[name] = self.flat_grads[offset : offset + n].reshape(shape)
+            offset += n
+        if n_log_std:
+            self.params["log_std"] = self.flat_params[offset:]
+            self.grads["log_std"] = self.flat_grads[offset:]
 
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """obs: (B, obs_dim) -> (policy head output (B, action_dim), values (B,)); keeps caches."""
@@ -266,6 +289,11 @@ class ActorCritic:
         h_pi = self.pi_trunk.forward(obs)
         h_v = h_pi if self.arch == "shared" else self.v_trunk.forward(obs)
         return self.pi_head.forward(h_pi), self.v_head.forward(h_v)[:, 0]
+
+    def policy(self, obs: np.ndarray) -> np.ndarray:
+        """The policy head alone, for acting: obs (B, obs_dim) -> (B, action_dim). Overwrites the cache."""
+        obs = np.asarray(obs, dtype=self.dtype)
+        return self.pi_head.forward(self.pi_trunk.forward(obs))
 
     def value(self, obs: np.ndarray) -> np.ndarray:
         """V(s) alone, for bootstrapping: obs (B, obs_dim) -> (B,). Overwrites the forward cache."""

@@ -49,6 +49,34 @@ def test_returns_terminal_wins_over_truncation():
     np.testing.assert_allclose(r, [2, 2])
 
 
+@pytest.mark.parametrize("lam", [0.0, 0.5, 0.95])
+def test_lambda_returns_are_gae_plus_values(lam):
+    rewards, values, terminated, truncated = random_segments(np.random.default_rng(4))
+    gamma = 0.9
+    # GAE (Schulman et al. 2016) written out: delta_t = r_t + gamma V_{t+1} - V_t, A_t = delta_t + gamma lam A_{t+1}
+    next_values = np.where(terminated, 0.0, values[..., 1:])
+    delta = rewards + gamma * next_values - values[..., :-1]
+    adv = np.zeros_like(rewards)
+    acc = np.zeros(rewards.shape[:-1])
+    for t in reversed(range(rewards.shape[-1])):
+        acc = delta[..., t] + gamma * lam * np.where(terminated[..., t] | truncated[..., t], 0.0, acc)
+        adv[..., t] = acc
+    got = nstep_returns(rewards, values, terminated, truncated, gamma, lam)
+    np.testing.assert_allclose(got, adv + values[..., :-1], rtol=1e-12, atol=1e-12)
+
+
+def test_lambda_one_is_algorithm_1_exactly():
+    rewards, values, terminated, truncated = random_segments(np.random.default_rng(5))
+    by_hand = np.empty_like(rewards)
+    ret = values[..., -1]
+    for i in reversed(range(rewards.shape[-1])):
+        ret = rewards[..., i] + 0.9 * np.where(
+            terminated[..., i], 0, np.where(truncated[..., i], values[..., i + 1], ret)
+        )
+        by_hand[..., i] = ret
+    np.testing.assert_array_equal(nstep_returns(rewards, values, terminated, truncated, 0.9, 1.0), by_hand)
+
+
 # --- V-trace ---------------------------------------------------------------------------------
 
 
@@ -210,7 +238,7 @@ def test_gaussian_actions_are_clipped_before_stepping_but_stored_unclipped():
     rng = np.random.default_rng(0)
     model = nets.ActorCritic(envs.obs_dim, "continuous", envs.action_dim, rng, log_std_init=3.0)
     seg = Trajectories.zeros(2, 1, 5, envs.obs_dim, envs)
-    a2cer.collect(envs, model, rng, envs.reset(), seg, 0)
+    a2cer.collect(envs, model, rng, envs.reset(), seg, 0, Config())
     assert np.abs(seg.actions).max() > 3.0  # exp(3) = 20: samples far outside [-3, 3]
     assert np.abs(np.array(sent)).max() <= 3.0
     np.testing.assert_allclose(np.array(sent), np.clip(seg.actions[:, 0].transpose(1, 0, 2), -3, 3))
@@ -368,3 +396,10 @@ def test_explicit_flags_override_the_preset():
     assert a2cer.preset_config("CartPole-v1").nenvs == 8
     assert a2cer.preset_config("CartPole-v1", nenvs=4).nenvs == 4
     assert a2cer.preset_config("Hopper-v5").nenvs == Config.nenvs
+
+
+def test_learning_rate_schedules():
+    assert a2cer.learning_rate(Config(lr=0.01), 7, 10) == 0.01
+    linear = Config(lr=0.01, lr_schedule="linear")
+    lrs = [a2cer.learning_rate(linear, u, 4) for u in range(1, 5)]
+    np.testing.assert_allclose(lrs, [0.01, 0.0075, 0.005, 0.0025])

@@ -212,6 +212,23 @@ def test_orthogonal_init_and_head_gains():
     assert not model.params["pi_head.b"].any()
 
 
+@pytest.mark.parametrize("arch", ["shared", "separate"])
+def test_parameters_and_gradients_are_views_of_one_vector(arch):
+    rng = np.random.default_rng(0)
+    model = nets.ActorCritic(3, "continuous", 2, rng, arch=arch, log_std_init=-0.5)
+    assert model.flat_params.size == sum(p.size for p in model.params.values())
+    for k in model.params:
+        assert np.shares_memory(model.params[k], model.flat_params), k
+        assert np.shares_memory(model.grads[k], model.flat_grads), k
+    np.testing.assert_array_equal(model.params["log_std"], [-0.5, -0.5])
+    obs, actions, returns, _, _ = make_batch(rng, "continuous", 3, 2, 5)
+    nets.a2c_loss(model, obs, actions, returns)
+    np.testing.assert_array_equal(model.flat_grads, np.concatenate([g.ravel() for g in model.grads.values()]))
+    model.flat_params *= 0.0  # the layers compute with the same memory
+    head, values = model.forward(obs)
+    assert not head.any() and not values.any()
+
+
 def test_same_seed_same_weights_and_dtype():
     a = nets.ActorCritic(4, "continuous", 2, np.random.default_rng(7), dtype=np.float32)
     b = nets.ActorCritic(4, "continuous", 2, np.random.default_rng(7), dtype=np.float32)

@@ -1,0 +1,186 @@
+"""Speed of A2CER on this machine, as ratios measured in one run.
+
+    python bench.py                       # CartPole-v1 and Hopper-v5, 16 envs x 5 steps
+    python bench.py --env CartPole-v1 --json
+
+For each env it measures (1) the raw steps/s of the same vector env the trainer uses, stepped with
+random actions; (2) training steps/s of A2C (``--buffer 0``); (3) training steps/s with replay
+(``--buffer 10 --sample 5``); (4) each training figure as a ratio of (1); (5) where the training time
+goes; (6) peak memory, and the memory growth between the middle and the end of a longer replay run.
+The three speeds are measured in turn within each repeat (so a noisy neighbour hits all of them
+alike) and each figure is the median over the repeats, after a warm-up. Training runs the hot path of
+``a2cer.train`` (``collect``, ``minibatch``, ``learn``) without its file output.
+"""
+
+from __future__ import annotations
+
+import a2cer  # first: it limits BLAS to one thread before NumPy loads
+
+# isort: split
+import argparse
+import json
+import resource
+import sys
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from envs import Envs
+
+
+def rss_mb() -> float:
+    """Resident memory of this process now, in MiB (Linux /proc)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def random_actions(envs: Envs, rng: np.random.Generator) -> np.ndarray:
+    if envs.action_kind == "discrete":
+        return rng.integers(0, envs.action_dim, envs.num_envs)
+    return rng.uniform(envs.action_low, envs.action_high, (envs.num_envs, envs.action_dim))
+
+
+def timed(fn, totals: dict, key: str):
+    """``fn`` wrapped so that the seconds spent in it add up in ``totals[key]``."""
+
+    def wrapper(*args, **kwargs):
+        t = time.perf_counter()
+        out = fn(*args, **kwargs)
+        totals[key] += time.perf_counter() - t
+        return out
+
+    return wrapper
+
+
+class Trainer:
+    """The pieces ``a2cer.train`` builds, stepped one update at a time, with time per phase."""
+
+    def __init__(self, config: a2cer.Config):
+        self.config = a2cer.resolve(config)
+        self.rng = np.random.default_rng(config.seed)
+        self.envs, self.model = a2cer.build(self.config, self.rng)
+        self.opt = a2cer.make_optimizer(self.model, self.config)
+        n, t = config.nenvs, config.nsteps
+        self.seg = a2cer.Trajectories.zeros(n, 1, t, self.envs.obs_dim, self.envs)
+        self.replay = a2cer.ReplayBuffer(config.buffer, n, t, self.envs.obs_dim, self.envs) if config.buffer else None
+        self.times: dict[str, float] = defaultdict(float)
+        self.envs.step = timed(self.envs.step, self.times, "env stepping")
+        self.opt.step = timed(self.opt.step, self.times, "optimizer")
+        self.obs = self.envs.reset()
+        self.steps = 0
+
+    def run(self, updates: int) -> None:
+        c, times = self.config, self.times
+        for _ in range(updates):
+            t0 = time.perf_counter()
+            env_before, opt_before = times["env stepping"], times["optimizer"]
+            self.obs, _ = a2cer.collect(self.envs, self.model, self.rng, self.obs, self.seg, self.steps, c)
+            t1 = time.perf_counter()
+            batch = a2cer.minibatch(self.seg, self.replay, self.rng, c)
+            t2 = time.perf_counter()
+            a2cer.learn(self.model, self.opt, self.envs, batch, c)
+            self.envs.update_obs_stats(self.seg.obs[:, 0, :-1].reshape(-1, self.envs.obs_dim))
+            t3 = time.perf_counter()
+            times["acting (forward + sampling)"] += (t1 - t0) - (times["env stepping"] - env_before)
+            times["replay sampling"] += t2 - t1
+            times["update forward/backward"] += (t3 - t2) - (times["optimizer"] - opt_before)
+            self.steps += c.nenvs * c.nsteps
+
+    def steps_per_second(self, seconds: float) -> float:
+        """Run whole updates for about ``seconds``; -> env steps per second of training."""
+        start, t0 = self.steps, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            self.run(1)
+        return (self.steps - start) / (time.perf_counter() - t0)
+
+
+def raw_steps_per_second(envs: Envs, rng: np.random.Generator, seconds: float) -> float:
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        envs.step(random_actions(envs, rng))
+        steps += envs.num_envs
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float) -> dict:
+    base = dict(nenvs=nenvs, nsteps=nsteps, seed=0, quiet=True, logdir="/tmp/a2cer-bench")
+    a2c = Trainer(a2cer.preset_config(env_id, **base))
+    replay = Trainer(a2cer.preset_config(env_id, buffer=10, sample=5, **base))
+    raw_envs, rng = Envs(env_id, nenvs, seed=0), np.random.default_rng(0)
+    raw_envs.reset()
+    a2c.run(20)  # warm-up; the replay trainer also fills its lists
+    replay.run(20)
+    raw_steps_per_second(raw_envs, rng, seconds / 4)
+    for t in (a2c, replay):
+        t.times.clear()
+    raw, a2c_sps, replay_sps = [], [], []
+    for _ in range(repeats):
+        raw.append(raw_steps_per_second(raw_envs, rng, seconds))
+        a2c_sps.append(a2c.steps_per_second(seconds))
+        replay_sps.append(replay.steps_per_second(seconds))
+    # Memory: the replay lists are full after 10 updates; RSS must stay flat from the middle to the end.
+    replay.run(max(20, int(replay_sps[-1] * seconds / (nenvs * nsteps))))
+    middle = rss_mb()
+    replay.run(max(20, int(replay_sps[-1] * seconds / (nenvs * nsteps))))
+    end = rss_mb()
+    result = {
+        "env": env_id,
+        "nenvs": nenvs,
+        "nsteps": nsteps,
+        "raw_sps": float(np.median(raw)),
+        "a2c_sps": float(np.median(a2c_sps)),
+        "replay_sps": float(np.median(replay_sps)),
+    }
+    result["a2c_ratio"] = result["a2c_sps"] / result["raw_sps"]
+    result["replay_ratio"] = result["replay_sps"] / result["raw_sps"]
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result["rss_growth_mb"] = end - middle
+    result["replay_storage_mb"] = replay.replay.data.nbytes / 2**20
+    for name, trainer in (("a2c", a2c), ("replay", replay)):
+        total = sum(trainer.times.values())
+        result[f"{name}_breakdown"] = {k: v / total for k, v in sorted(trainer.times.items())}
+    for envs in (raw_envs, a2c.envs, replay.envs):
+        envs.close()
+    return result
+
+
+def print_table(results: list[dict]) -> None:
+    print(f"{'env':<16}{'raw steps/s':>12}{'A2C':>10}{'ratio':>7}{'replay':>10}{'ratio':>7}{'peak MB':>9}{'growth':>8}")
+    for r in results:
+        print(
+            f"{r['env']:<16}{r['raw_sps']:>12,.0f}{r['a2c_sps']:>10,.0f}{r['a2c_ratio']:>7.2f}"
+            f"{r['replay_sps']:>10,.0f}{r['replay_ratio']:>7.2f}{r['peak_rss_mb']:>9.0f}{r['rss_growth_mb']:>8.1f}"
+        )
+    for r in results:
+        for name in ("a2c", "replay"):
+            parts = ", ".join(f"{k} {v:.0%}" for k, v in r[f"{name}_breakdown"].items())
+            print(f"{r['env']} {name}: {parts}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", nargs="+", default=["CartPole-v1", "Hopper-v5"], help="environment ids")
+    parser.add_argument("--nenvs", type=int, default=16, help="parallel environments")
+    parser.add_argument("--nsteps", type=int, default=5, help="steps per update (t_max)")
+    parser.add_argument("--repeats", type=int, default=5, help="repeats; each figure is their median")
+    parser.add_argument("--seconds", type=float, default=1.5, help="seconds of each measurement")
+    parser.add_argument("--json", action="store_true", help="print one JSON object per env instead of a table")
+    args = parser.parse_args(argv)
+    results = []
+    for env_id in args.env:
+        try:
+            result = bench_env(env_id, args.nenvs, args.nsteps, args.repeats, args.seconds)
+        except a2cer.InputError as e:
+            print(f"bench.py: error: {e}", file=sys.stderr)
+            return 2
+        results.append(result)
+        if args.json:
+            print(json.dumps(result), flush=True)
+    if not args.json:
+        print_table(results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

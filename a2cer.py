@@ -131,8 +131,9 @@ PRESETS: dict[str, dict] = {
     "CartPole-v1": {"nenvs": 8, "ent_coef": 0.0},
     # RL Baselines3 Zoo a2c.yml (MountainCar-v0: n_envs 16, normalize obs, ent_coef 0.0).
     "MountainCar-v0": {"nenvs": 16, "ent_coef": 0.0, "norm_obs": True},
-    # Our tuning runs (README, "Results"): observation normalisation, no entropy bonus.
-    "InvertedPendulum-v5": {"ent_coef": 0.0, "norm_obs": True},
+    # Our tuning runs (README, "Results"; 3 seeds each of lr 1e-3, 2e-3 and 3e-3 with 8 envs): 8 envs,
+    # lr 3e-3 decayed linearly, no entropy bonus, observation normalisation (on for MuJoCo anyway).
+    "InvertedPendulum-v5": {"nenvs": 8, "lr": 3e-3, "lr_schedule": "linear", "ent_coef": 0.0, "norm_obs": True},
 }
 
 

@@ -47,6 +47,7 @@ def finished(run_dir: str) -> bool:
 def run_one(args: list[str], log_path: str) -> int:
     """One a2cer.py process with a single BLAS thread; its output goes to ``log_path``."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
     with open(log_path, "w") as log:
         cmd = [sys.executable, os.path.join(HERE, "a2cer.py"), *args]
         return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env).returncode
@@ -94,12 +95,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(jobs)} runs to do ({len(args.setting) * len(args.seeds) - len(jobs)} already finished)")
     t0, failed = time.time(), []
     with ThreadPoolExecutor(max_workers=args.workers) as pool:
-        futures = {pool.submit(run_one, flags, run_dir + ".log"): run_dir for run_dir, flags in jobs}
+        futures = {pool.submit(run_one, flags, os.path.join(run_dir, "stdout.log")): run_dir for run_dir, flags in jobs}
         for i, future in enumerate(as_completed(futures), 1):
             run_dir, rc = futures[future], future.result()
             if rc != 0:
                 failed.append(run_dir)
-            status = "ok" if rc == 0 else f"FAILED (exit {rc}, see {run_dir}.log)"
+            status = "ok" if rc == 0 else f"FAILED (exit {rc}, see {run_dir}/stdout.log)"
             print(f"[{i}/{len(jobs)}] {time.time() - t0:7.0f}s  {os.path.basename(run_dir)}  {status}", flush=True)
     if failed:
         print(f"sweep.py: {len(failed)} runs failed: {failed}", file=sys.stderr)

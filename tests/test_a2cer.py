@@ -403,3 +403,17 @@ def test_learning_rate_schedules():
     linear = Config(lr=0.01, lr_schedule="linear")
     lrs = [a2cer.learning_rate(linear, u, 4) for u in range(1, 5)]
     np.testing.assert_allclose(lrs, [0.01, 0.0075, 0.005, 0.0025])
+
+
+def test_bench_json_keys():
+    cmd = [sys.executable, os.path.join(ROOT, "bench.py"), "--env", "CartPole-v1", "--json"]
+    out = subprocess.run([*cmd, "--repeats", "1", "--seconds", "0.05"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    keys = {"env", "nenvs", "nsteps", "raw_sps", "a2c_sps", "replay_sps", "a2c_ratio", "replay_ratio", "peak_rss_mb"}
+    assert keys <= result.keys()
+    assert result["env"] == "CartPole-v1" and result["nenvs"] == 16 and result["nsteps"] == 5
+    assert result["a2c_ratio"] == pytest.approx(result["a2c_sps"] / result["raw_sps"])
+    parts = result["replay_breakdown"]
+    assert {"acting (forward + sampling)", "env stepping", "update forward/backward", "optimizer"} <= parts.keys()
+    assert {"replay sampling"} <= parts.keys() and sum(parts.values()) == pytest.approx(1.0)

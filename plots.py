@@ -6,6 +6,7 @@ episodes by the environment step at which they ended (``monitor.csv``'s ``step``
 thread order) and take the running mean over the last ``window`` episodes.
 
     python plots.py runs/CartPole-v1__b0_s0__seed1 runs/CartPole-v1__b10_s5__seed1 -o curves.png
+    python plots.py --table2 runs/table2 -o table2.png      # the grid of Table II from a sweep.py --table2
 
 Runs that differ only in their seed form one curve: the mean over seeds with a band of one standard
 deviation. Only ``monitor.csv`` and ``config.json`` are read, so runs made elsewhere plot too.
@@ -19,6 +20,34 @@ import os
 import sys
 
 import numpy as np
+
+# The settings of the paper's Table II (Sec. IV-B), for ``sweep.py --table2`` and ``plots.py --table2``.
+# Column (A) varies the buffer size at a fixed sample size, (B) the sample size at a fixed buffer size,
+# (C) compares prioritised with uniform sampling at that buffer and sample; each panel has the baseline.
+# InvertedPendulum uses the classic grid, as in the paper's figure.
+TABLE2_GRIDS = {
+    "classic": {"buffers": (5, 10, 20, 50, 100), "sample": 5, "samples": (5, 10, 20), "buffer": 20},
+    "mujoco": {"buffers": (2, 5, 10), "sample": 2, "samples": (2, 5), "buffer": 10},
+}
+# env -> (grid, default total steps, the running-mean return that counts as solved)
+TABLE2_ENVS = {
+    "CartPole-v1": ("classic", 300_000, 475.0),
+    "MountainCar-v0": ("classic", 1_000_000, -120.0),
+    "InvertedPendulum-v5": ("classic", 300_000, 950.0),
+    "Hopper-v5": ("mujoco", 1_000_000, 1000.0),
+    "HalfCheetah-v5": ("mujoco", 1_000_000, 1500.0),
+    "Humanoid-v5": ("mujoco", 2_000_000, 400.0),
+}
+
+
+def table2_settings(env: str) -> list[str]:
+    """The a2cer.py flags of every Table II setting for ``env``: baseline, columns (A), (B), (C)."""
+    g = TABLE2_GRIDS[TABLE2_ENVS[env][0]]
+    settings = ["--buffer 0"]
+    settings += [f"--buffer {b} --sample {g['sample']}" for b in g["buffers"]]
+    settings += [f"--buffer {g['buffer']} --sample {s}" for s in g["samples"]]
+    settings.append(f"--buffer {g['buffer']} --sample {g['sample']} --prioritized")
+    return list(dict.fromkeys(settings))  # (A) and (B) share their fixed point
 
 
 class RunDirError(ValueError):
@@ -81,13 +110,16 @@ def label(config: dict) -> str:
     return text
 
 
+NOT_A_SETTING = ("seed", "logdir", "save", "load", "quiet", "overwrite", "resume", "log_interval", "save_interval")
+
+
 def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:
     """Run directories grouped by their config without seed, logdir and output paths; keyed by label."""
     groups: dict[tuple, list[str]] = {}
     names: dict[tuple, str] = {}
     for d in run_dirs:
         config = read_config(d)
-        key = tuple(sorted((k, str(v)) for k, v in config.items() if k not in ("seed", "logdir", "save", "quiet")))
+        key = tuple(sorted((k, str(v)) for k, v in config.items() if k not in NOT_A_SETTING))
         groups.setdefault(key, []).append(d)
         names[key] = f"{config['env']}: {label(config)}"
     return {names[k]: v for k, v in groups.items()}
@@ -110,37 +142,114 @@ def curve(run_dirs: list[str], window: int, points: int = 200) -> tuple[np.ndarr
     return x, np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
 
 
-def plot_runs(run_dirs: list[str], out: str, window: int = 100) -> None:
-    """Learning curves of ``run_dirs`` (one curve per setting, seeds averaged) written to ``out``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name, dirs in group_runs(run_dirs).items():
+def draw_curves(ax, groups: dict[str, list[str]], window: int) -> list[str]:
+    """One curve per group (mean over its seeds, band of one standard deviation) on ``ax``. -> the labels."""
+    for name, dirs in groups.items():
         x, mean, std = curve(dirs, window)
         (line,) = ax.plot(x, mean, label=f"{name} ({len(dirs)} seeds)")
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("Steps")
-    ax.set_ylabel(f"Reward (running mean of {window} episodes)")
-    ax.set_title("Mean over seeds, band: one standard deviation")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
+    ax.legend(fontsize=7)
+    return list(groups)
+
+
+def save_figure(fig, out: str) -> None:
+    """Write ``fig`` to ``out`` (format from the extension) via a temporary file and a rename."""
+    import matplotlib.pyplot as plt
+
     tmp = f"{out}.tmp{os.getpid()}{os.path.splitext(out)[1]}"
     fig.savefig(tmp)
     os.replace(tmp, out)
     plt.close(fig)
 
 
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_runs(run_dirs: list[str], out: str, window: int = 100) -> list[list[str]]:
+    """Learning curves of ``run_dirs`` (one curve per setting, seeds averaged) written to ``out``.
+
+    -> the legend labels of each panel (here one panel).
+    """
+    fig, ax = pyplot().subplots(figsize=(7, 4.5))
+    labels = draw_curves(ax, group_runs(run_dirs), window)
+    ax.set_ylabel(f"Reward (running mean of {window} episodes)")
+    ax.set_title("Mean over seeds, band: one standard deviation")
+    fig.tight_layout()
+    save_figure(fig, out)
+    return [labels]
+
+
+def table2_panels(env_dir: str, env: str) -> list[tuple[str, dict[str, list[str]]]]:
+    """The three panels of one Table II row: (title, {legend label: run dirs}) from a sweep's env folder."""
+    g = TABLE2_GRIDS[TABLE2_ENVS[env][0]]
+    runs = sorted(os.path.join(env_dir, d) for d in os.listdir(env_dir) if os.path.isdir(os.path.join(env_dir, d)))
+    if not runs:
+        raise RunDirError(f"{env_dir}: no run directories")
+    panels: list[tuple[str, dict[str, list[str]]]] = [
+        (f"(A) buffer size, sample size {g['sample']}", {}),
+        (f"(B) sample size, buffer size {g['buffer']}", {}),
+        (f"(C) buffer {g['buffer']}, sample {g['sample']}", {}),
+    ]
+    for d in runs:
+        c = read_config(d)
+        if c["buffer"] == 0:
+            for _, groups in panels:
+                groups.setdefault("Baseline", []).append(d)
+            continue
+        prioritized = bool(c.get("prioritized"))
+        if c["sample"] == g["sample"] and not prioritized:
+            panels[0][1].setdefault(f"Buffer size {c['buffer']}", []).append(d)
+        if c["buffer"] == g["buffer"] and not prioritized:
+            panels[1][1].setdefault(f"Sample size {c['sample']}", []).append(d)
+        if c["buffer"] == g["buffer"] and c["sample"] == g["sample"]:
+            panels[2][1].setdefault("Prioritized" if prioritized else "Non-prioritized", []).append(d)
+    return panels
+
+
+def plot_table2(sweep_dir: str, out: str, window: int = 100) -> list[list[str]]:
+    """The Table II grid: a row per environment of ``sweep_dir``, columns (A), (B), (C).
+
+    -> the legend labels of each panel, row by row.
+    """
+    if not os.path.isdir(sweep_dir):
+        raise RunDirError(f"{sweep_dir}: not a directory (give the --out of a sweep.py --table2 run)")
+    envs = [e for e in TABLE2_ENVS if os.path.isdir(os.path.join(sweep_dir, e))]
+    if not envs:
+        raise RunDirError(f"{sweep_dir}: no environment folders ({', '.join(TABLE2_ENVS)})")
+    fig, axes = pyplot().subplots(len(envs), 3, figsize=(15, 3.6 * len(envs)), squeeze=False)
+    labels = []
+    for row, env in zip(axes, envs, strict=True):
+        for ax, (title, groups) in zip(row, table2_panels(os.path.join(sweep_dir, env), env), strict=True):
+            labels.append(draw_curves(ax, groups, window))
+            ax.set_title(f"{env} {title}", fontsize=9)
+            ax.set_ylabel("Reward")
+    fig.suptitle(f"Table II: running mean of {window} episodes; mean over seeds, band: one standard deviation")
+    fig.tight_layout()
+    save_figure(fig, out)
+    return labels
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Learning curves (the paper's Sec. III-C metric) of a2cer.py runs.")
-    parser.add_argument("runs", nargs="+", help="run directories (each with monitor.csv and config.json)")
+    parser.add_argument("runs", nargs="*", help="run directories (each with monitor.csv and config.json)")
+    parser.add_argument("--table2", metavar="SWEEP_DIR", help="plot the Table II grid of a sweep.py --table2 run")
     parser.add_argument("-o", "--out", default="curves.png", help="figure file: .png, .svg or .pdf")
     parser.add_argument("--window", type=int, default=100, help="running-average window in episodes")
     args = parser.parse_args(argv)
+    if bool(args.runs) == bool(args.table2):
+        parser.error("give run directories or --table2 SWEEP_DIR (one of the two)")
     try:
-        plot_runs(args.runs, args.out, args.window)
+        if args.table2:
+            plot_table2(args.table2, args.out, args.window)
+        else:
+            plot_runs(args.runs, args.out, args.window)
     except RunDirError as e:
         print(f"plots.py: error: {e}", file=sys.stderr)
         return 2

@@ -1,13 +1,21 @@
 """Run a grid of a2cer.py settings times seeds as parallel processes, then summarise them.
 
-    python sweep.py --out runs/sweep-cartpole --env CartPole-v1 --total-steps 300000 --seeds 1 2 3 4 5 \\
+    python sweep.py --out runs/cartpole --env CartPole-v1 --total-steps 300000 --seeds 1 2 3 4 5 \\
         --threshold 475 --setting "--buffer 0" --setting "--buffer 10 --sample 5"
+    python sweep.py --out runs/table2 --table2 --envs CartPole-v1 MountainCar-v0 --seeds 1 2 3
+    python sweep.py --out runs/table2 --table2 --ray local        # the same sweep as Ray tasks
 
-Each run is ``a2cer.py <setting> --env E --seed S --total-steps N --logdir OUT/<name>__seed<S>`` in its own
-process, limited to one BLAS thread so that the workers do not fight over cores. A run whose
-``summary.json`` says it finished is skipped, so an interrupted sweep resumes where it stopped. The
-summary gives, per setting, how many seeds reached the threshold, the median steps to it (the paper's
-Sec. III-C metric: running mean of the last 100 episodes), and the median final running mean.
+Each run is ``a2cer.py <setting> <--flags> --env E --seed S --total-steps N`` in a process of its own with
+one BLAS thread, so that the workers do not fight over cores, and lands in ``OUT/<env>/<setting>__seed<S>``
+(its output in ``stdout.log`` there). A run whose ``summary.json`` says it finished is skipped, so an
+interrupted sweep resumes where it stopped. ``--table2`` runs the settings of the paper's Table II
+(``plots.TABLE2_GRIDS``) for each environment. The summary gives, per setting, how many seeds reached the
+threshold, the median steps to it (the paper's Sec. III-C metric, running mean of the last 100
+episodes) and the median final running mean; it is also written to ``OUT/summary.md``.
+
+With ``--ray ADDRESS`` (``pip install -r requirements-ray.txt``) every run is a Ray task on that cluster
+(``--ray local`` starts one on this machine). A task runs in a temporary folder and returns the files of
+its run, which are written to the same layout as a local sweep's.
 """
 
 from __future__ import annotations
@@ -19,8 +27,11 @@ import re
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -29,85 +40,183 @@ import plots
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+@dataclass
+class Job:
+    """One run of the sweep."""
+
+    env: str
+    setting: str
+    seed: int
+    flags: list[str]  # the a2cer.py arguments, without --logdir
+    run_dir: str
+
+
 def run_name(setting: str) -> str:
-    """A directory name for a setting: "--buffer 10 --sample 5" -> "buffer10_sample5"."""
-    name = re.sub(r"[^A-Za-z0-9.]+", "_", setting.replace("--", " ")).strip("_")
+    """A directory name for a setting: "--buffer 10 --log-std-init -0.5" -> "buffer_10_log-std-init_-0.5"."""
+    name = re.sub(r"[^A-Za-z0-9.\-]+", "_", re.sub(r"(^|\s)--", " ", setting)).strip("_")
     return name or "defaults"
 
 
 def finished(run_dir: str) -> bool:
-    path = os.path.join(run_dir, "summary.json")
     try:
-        with open(path) as f:
+        with open(os.path.join(run_dir, "summary.json")) as f:
             return not json.load(f)["interrupted"]
     except (OSError, ValueError, KeyError):
         return False
 
 
-def run_one(args: list[str], log_path: str) -> int:
-    """One a2cer.py process with a single BLAS thread; its output goes to ``log_path``."""
+def run_job(flags: list[str], code_dir: str | None = None) -> tuple[int, dict[str, bytes]]:
+    """One a2cer.py run in a temporary folder, with one BLAS thread. -> (exit code, the files of its run).
+
+    ``code_dir`` holds a2cer.py; None means the current folder (a Ray task's working_dir).
+    """
+    script = os.path.join(code_dir or os.getcwd(), "a2cer.py")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    os.makedirs(os.path.dirname(log_path), exist_ok=True)
-    with open(log_path, "w") as log:
-        cmd = [sys.executable, os.path.join(HERE, "a2cer.py"), *args]
-        return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env).returncode
+    with tempfile.TemporaryDirectory(prefix="a2cer-sweep-") as tmp:
+        logdir = os.path.join(tmp, "run")
+        cmd = [sys.executable, script, *flags, "--logdir", logdir, "--save", os.path.join(logdir, "model.npz")]
+        out = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+        files = {"stdout.log": out.stdout}
+        if os.path.isdir(logdir):
+            for name in os.listdir(logdir):
+                with open(os.path.join(logdir, name), "rb") as f:
+                    files[name] = f.read()
+        return out.returncode, files
 
 
-def summarise(out: str, settings: list[str], seeds: list[int], threshold: float | None, window: int) -> str:
-    """A Markdown table: per setting, seeds at the threshold, median steps to it, median final mean."""
-    head = "| setting | seeds | reached threshold | median steps to threshold | median final running mean |"
-    lines = [head, "|---|---|---|---|---|"]
-    for setting in settings:
-        hits, finals = [], []
-        for seed in seeds:
-            steps, returns = plots.read_monitor(os.path.join(out, f"{run_name(setting)}__seed{seed}"))
-            finals.append(plots.running_mean(returns, window)[-1] if len(returns) else np.nan)
-            hit = plots.steps_to_threshold(steps, returns, threshold, window) if threshold is not None else None
-            if hit is not None:
-                hits.append(hit)
-        reached = f"{len(hits)}/{len(seeds)}" if threshold is not None else "-"
-        median_hit = f"{np.median(hits):,.0f}" if hits else "-"
-        lines.append(f"| `{setting}` | {len(seeds)} | {reached} | {median_hit} | {np.median(finals):.1f} |")
+def store(run_dir: str, files: dict[str, bytes]) -> None:
+    """Write a run's files into ``run_dir``, each atomically, ``summary.json`` last (it marks a finished run)."""
+    os.makedirs(run_dir, exist_ok=True)
+    for name in sorted(files, key=lambda n: n == "summary.json"):
+        tmp = os.path.join(run_dir, f".{name}.tmp")
+        with open(tmp, "wb") as f:
+            f.write(files[name])
+        os.replace(tmp, os.path.join(run_dir, name))
+
+
+def with_real_paths(files: dict[str, bytes], run_dir: str) -> dict[str, bytes]:
+    """The run's files with config.json and summary.json pointing at ``run_dir`` (it ran in a temporary folder)."""
+    real = {"logdir": run_dir, "save": os.path.join(run_dir, "model.npz"), "model": os.path.join(run_dir, "model.npz")}
+    out = dict(files)
+    for name, block in (("config.json", "config"), ("summary.json", None)):
+        if name in files:
+            doc = json.loads(files[name])
+            target = doc[block] if block else doc
+            target.update({k: v for k, v in real.items() if k in target})
+            out[name] = (json.dumps(doc, indent=2) + "\n").encode()
+    return out
+
+
+def run_local(jobs: list[Job], workers: int) -> Iterator[tuple[Job, int, dict[str, bytes]]]:
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(run_job, job.flags, HERE): job for job in jobs}
+        for future in as_completed(futures):
+            yield (futures[future], *future.result())
+
+
+def run_ray(jobs: list[Job], address: str) -> Iterator[tuple[Job, int, dict[str, bytes]]]:
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("sweep.py: error: --ray needs Ray: pip install -r requirements-ray.txt") from None
+    excludes = [".venv", "venv", "runs", ".git", "figures", "__pycache__", ".pytest_cache", ".ruff_cache"]
+    runtime_env = {"working_dir": HERE, "excludes": excludes}
+    ray.init(address=None if address == "local" else address, runtime_env=runtime_env, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(run_job)
+        pending = {task.remote(job.flags): job for job in jobs}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            job = pending.pop(done[0])
+            yield (job, *ray.get(done[0]))
+    finally:
+        ray.shutdown()
+
+
+def make_jobs(args: argparse.Namespace) -> list[Job]:
+    jobs = []
+    for env in args.envs:
+        settings = plots.table2_settings(env) if args.table2 else args.setting
+        steps = args.total_steps or plots.TABLE2_ENVS[env][1]
+        for setting in settings:
+            for seed in args.seeds:
+                flags = [*shlex.split(setting), *shlex.split(args.flags), "--env", env, "--seed", str(seed)]
+                flags += ["--total-steps", str(steps), "--quiet"]
+                run_dir = os.path.join(args.out, env, f"{run_name(setting)}__seed{seed}")
+                jobs.append(Job(env, setting, seed, flags, run_dir))
+    return jobs
+
+
+def summarise(jobs: list[Job], threshold: Callable[[str], float | None], window: int) -> str:
+    """Markdown tables, one per env: per setting, seeds at the threshold, median steps, median final mean."""
+    lines = []
+    for env in dict.fromkeys(job.env for job in jobs):
+        limit = threshold(env)
+        lines += [f"### {env} (threshold {limit})", ""]
+        lines += ["| setting | seeds | reached threshold | median steps to threshold | median final running mean |"]
+        lines += ["|---|---|---|---|---|"]
+        for setting in dict.fromkeys(job.setting for job in jobs if job.env == env):
+            hits, finals, seeds = [], [], 0
+            for job in jobs:
+                if job.env == env and job.setting == setting:
+                    steps, returns = plots.read_monitor(job.run_dir)
+                    finals.append(plots.running_mean(returns, window)[-1] if len(returns) else np.nan)
+                    hit = plots.steps_to_threshold(steps, returns, limit, window) if limit is not None else None
+                    hits += [hit] if hit is not None else []
+                    seeds += 1
+            reached = f"{len(hits)}/{seeds}" if limit is not None else "-"
+            median_hit = f"{np.median(hits):,.0f}" if hits else "-"
+            lines.append(f"| `{setting}` | {seeds} | {reached} | {median_hit} | {np.median(finals):.1f} |")
+        lines.append("")
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", required=True, help="sweep directory; each run gets OUT/<setting>__seed<S>")
-    parser.add_argument("--env", required=True, help="Gymnasium id passed to every run")
-    parser.add_argument("--setting", action="append", required=True, help="a2cer.py flags of one setting (repeat)")
+    parser.add_argument("--out", required=True, help="sweep folder; each run gets OUT/<env>/<setting>__seed<S>")
+    parser.add_argument("--env", "--envs", dest="envs", nargs="+", help="Gymnasium ids (with --table2: a subset)")
+    parser.add_argument("--setting", action="append", help="a2cer.py flags of one setting (repeat the option)")
+    parser.add_argument("--table2", action="store_true", help="the settings of the paper's Table II per env")
+    parser.add_argument("--flags", default="", help='flags added to every run, e.g. "--correction vtrace"')
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="seeds of every setting")
-    parser.add_argument("--total-steps", type=int, required=True, help="steps of every run")
+    parser.add_argument("--total-steps", type=int, help="steps of every run (--table2: per-env defaults)")
     parser.add_argument("--threshold", type=float, help="running-mean return that counts as solved")
     parser.add_argument("--window", type=int, default=100, help="running-mean window in episodes")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="runs at once")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="local runs at once")
+    parser.add_argument("--ray", metavar="ADDRESS", help="run on the Ray cluster at ADDRESS ('local': start one)")
     args = parser.parse_args(argv)
+    if args.table2:
+        unknown = sorted(set(args.envs or []) - set(plots.TABLE2_ENVS))
+        if unknown or args.setting:
+            parser.error(f"--table2 takes --envs from {', '.join(plots.TABLE2_ENVS)} and no --setting")
+        args.envs = args.envs or list(plots.TABLE2_ENVS)
+    elif not (args.envs and args.setting and args.total_steps):
+        parser.error("give --env, --setting (one or more) and --total-steps, or --table2")
+    return args
 
-    os.makedirs(args.out, exist_ok=True)
-    jobs = []
-    for setting in args.setting:
-        for seed in args.seeds:
-            run_dir = os.path.join(args.out, f"{run_name(setting)}__seed{seed}")
-            if not finished(run_dir):
-                flags = [*shlex.split(setting), "--env", args.env, "--seed", str(seed)]
-                flags += ["--total-steps", str(args.total_steps), "--logdir", run_dir, "--overwrite", "--quiet"]
-                jobs.append((run_dir, flags))
-    print(f"{len(jobs)} runs to do ({len(args.setting) * len(args.seeds) - len(jobs)} already finished)")
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    all_jobs = make_jobs(args)
+    jobs = [job for job in all_jobs if not finished(job.run_dir)]
+    print(f"{len(jobs)} runs to do ({len(all_jobs) - len(jobs)} already finished)", flush=True)
+    runs = run_ray(jobs, args.ray) if args.ray else run_local(jobs, args.workers)
     t0, failed = time.time(), []
-    with ThreadPoolExecutor(max_workers=args.workers) as pool:
-        futures = {pool.submit(run_one, flags, os.path.join(run_dir, "stdout.log")): run_dir for run_dir, flags in jobs}
-        for i, future in enumerate(as_completed(futures), 1):
-            run_dir, rc = futures[future], future.result()
-            if rc != 0:
-                failed.append(run_dir)
-            status = "ok" if rc == 0 else f"FAILED (exit {rc}, see {run_dir}/stdout.log)"
-            print(f"[{i}/{len(jobs)}] {time.time() - t0:7.0f}s  {os.path.basename(run_dir)}  {status}", flush=True)
+    for i, (job, rc, files) in enumerate(runs, 1):
+        store(job.run_dir, with_real_paths(files, job.run_dir))
+        status = "ok" if rc == 0 else f"FAILED (exit {rc}, see {job.run_dir}/stdout.log)"
+        failed += [job.run_dir] if rc != 0 else []
+        print(f"[{i}/{len(jobs)}] {time.time() - t0:7.0f}s  {job.env}  {os.path.basename(job.run_dir)}  {status}")
     if failed:
         print(f"sweep.py: {len(failed)} runs failed: {failed}", file=sys.stderr)
         return 1
-    table = summarise(args.out, args.setting, args.seeds, args.threshold, args.window)
+
+    def threshold(env: str) -> float | None:
+        return args.threshold if args.threshold is not None else plots.TABLE2_ENVS.get(env, (None, None, None))[2]
+
+    table = summarise(all_jobs, threshold, args.window)
     with open(os.path.join(args.out, "summary.md"), "w") as f:
-        f.write(table + "\n")
+        f.write(table)
     print(table)
     return 0
 

@@ -1,0 +1,182 @@
+"""plots.py (the Sec. III-C metric, learning curves, the Table II grid) and sweep.py (resume, Ray)."""
+
+import importlib.util
+import json
+import os
+import re
+
+import numpy as np
+import pytest
+
+import a2cer
+import plots
+import sweep
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def fake_run(path, rows, **config):
+    """A run folder with a hand-made monitor.csv (rows of r, l, t, thread, step) and config.json."""
+    os.makedirs(path, exist_ok=True)
+    with open(os.path.join(path, "monitor.csv"), "w") as f:
+        f.write('#{"t_start": 0, "env_id": "CartPole-v1"}\nr,l,t,thread,step\n')
+        f.writelines(",".join(str(x) for x in row) + "\n" for row in rows)
+    full = {**a2cer.dataclasses.asdict(a2cer.Config()), **config, "logdir": str(path)}
+    with open(os.path.join(path, "config.json"), "w") as f:
+        json.dump({"config": full}, f)
+    return str(path)
+
+
+def test_metric_sorts_all_threads_by_time_then_averages(tmp_path):
+    # Thread 1's episodes end at steps 20 and 40, thread 0's at 30 and 10, written out of order.
+    run = fake_run(tmp_path / "r", [(4, 4, 0.1, 1, 20), (1, 1, 0.1, 0, 30), (2, 2, 0.1, 1, 40), (8, 8, 0.1, 0, 10)])
+    steps, returns = plots.read_monitor(run)
+    np.testing.assert_array_equal(steps, [10, 20, 30, 40])
+    np.testing.assert_array_equal(returns, [8, 4, 1, 2])
+    np.testing.assert_allclose(plots.running_mean(returns, window=2), [8, 6, 2.5, 1.5])
+    np.testing.assert_allclose(plots.running_mean(returns, window=100), [8, 6, 13 / 3, 15 / 4])
+    assert plots.steps_to_threshold(steps, returns, 5.0, window=2) == 20  # (8 + 4) / 2, the first full window
+    assert plots.steps_to_threshold(steps, returns, 7.0, window=2) is None  # 8 alone is not a full window
+
+
+def test_ties_keep_the_file_order(tmp_path):
+    run = fake_run(tmp_path / "r", [(5, 5, 0, 0, 16), (7, 7, 0, 3, 16)])
+    assert list(plots.read_monitor(run)[1]) == [5, 7]
+
+
+def test_missing_and_malformed_runs_name_the_folder(tmp_path):
+    with pytest.raises(plots.RunDirError, match=re.escape(str(tmp_path / "nothing")) + ": no monitor.csv"):
+        plots.read_monitor(str(tmp_path / "nothing"))
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "monitor.csv").write_text("r,l\n1,2\n")
+    with pytest.raises(plots.RunDirError, match=re.escape(str(bad)) + ": malformed monitor.csv"):
+        plots.read_monitor(str(bad))
+    (bad / "monitor.csv").write_text("#{}\nr,l,t,thread,step\n1,2,x,0,5\n")
+    with pytest.raises(plots.RunDirError, match="malformed monitor.csv"):
+        plots.read_monitor(str(bad))
+    assert plots.main([str(tmp_path / "nothing"), "-o", str(tmp_path / "f.png")]) == 2
+
+
+def synthetic_seeds(root, name, n_seeds, level, **config):
+    rng = np.random.default_rng(level)
+    dirs = []
+    for seed in range(1, n_seeds + 1):
+        rows = [(level + rng.normal(), 10, 0, i % 4, 100 * (i + 1)) for i in range(150)]
+        dirs.append(fake_run(root / f"{name}__seed{seed}", rows, seed=seed, **config))
+    return dirs
+
+
+@pytest.mark.parametrize("ext", ["png", "svg", "pdf"])
+def test_curves_group_seeds_into_one_labelled_curve(tmp_path, ext):
+    dirs = synthetic_seeds(tmp_path, "base", 3, 20, buffer=0, sample=0)
+    dirs += synthetic_seeds(tmp_path, "replay", 2, 40, buffer=20, sample=5, prioritized=True)
+    out = tmp_path / f"fig.{ext}"
+    labels = plots.plot_runs(dirs, str(out))
+    assert labels == [["CartPole-v1: Baseline", "CartPole-v1: Buffer size 20, sample size 5, prioritized"]]
+    assert out.stat().st_size > 1000
+
+
+def test_table2_grid_has_three_panels_per_env(tmp_path):
+    env_dir = tmp_path / "sweep" / "CartPole-v1"
+    synthetic_seeds(env_dir, "b0", 2, 10, buffer=0, sample=0)
+    for b in (5, 20):
+        synthetic_seeds(env_dir, f"b{b}", 2, 10 + b, buffer=b, sample=5)
+    synthetic_seeds(env_dir, "b20s10", 2, 35, buffer=20, sample=10)
+    synthetic_seeds(env_dir, "b20p", 2, 45, buffer=20, sample=5, prioritized=True)
+    out = tmp_path / "t2.png"
+    labels = plots.plot_table2(str(tmp_path / "sweep"), str(out))
+    assert labels == [
+        ["Baseline", "Buffer size 20", "Buffer size 5"],
+        ["Baseline", "Sample size 5", "Sample size 10"],
+        ["Baseline", "Non-prioritized", "Prioritized"],
+    ]
+    assert out.stat().st_size > 1000
+    assert plots.main(["--table2", str(tmp_path / "empty"), "-o", str(out)]) == 2
+
+
+def test_table2_settings_follow_the_paper():
+    classic = plots.table2_settings("CartPole-v1")
+    assert classic[0] == "--buffer 0"
+    assert [s for s in classic if s.endswith("--sample 5") and "--buffer 0" not in s] == [
+        f"--buffer {b} --sample 5" for b in (5, 10, 20, 50, 100)
+    ]
+    assert "--buffer 20 --sample 10" in classic and "--buffer 20 --sample 20" in classic
+    assert "--buffer 20 --sample 5 --prioritized" in classic and len(classic) == len(set(classic)) == 9
+    mujoco = plots.table2_settings("Hopper-v5")
+    assert mujoco == [
+        "--buffer 0",
+        "--buffer 2 --sample 2",
+        "--buffer 5 --sample 2",
+        "--buffer 10 --sample 2",
+        "--buffer 10 --sample 5",
+        "--buffer 10 --sample 2 --prioritized",
+    ]
+    for env in plots.TABLE2_ENVS:  # every setting is valid for a2cer.py
+        for setting in plots.table2_settings(env):
+            flags = dict(zip(setting.split()[::2], setting.split()[1::2], strict=False))
+            a2cer.validate(a2cer.Config(env=env, buffer=int(flags["--buffer"]), sample=int(flags.get("--sample", 0))))
+
+
+def run_sweep(out, capsys, *extra):
+    args = ["--out", str(out), "--env", "CartPole-v1", "--setting", "--buffer 0", "--setting", "--buffer 2 --sample 1"]
+    rc = sweep.main([*args, "--seeds", "1", "--total-steps", "600", "--threshold", "20", "--workers", "2", *extra])
+    return rc, capsys.readouterr().out
+
+
+def layout(root):
+    return sorted(os.path.relpath(os.path.join(d, f), root) for d, _, files in os.walk(root) for f in files)
+
+
+def test_sweep_runs_then_resumes_without_rerunning(tmp_path, capsys):
+    rc, out = run_sweep(tmp_path / "s", capsys)
+    assert rc == 0 and "2 runs to do (0 already finished)" in out
+    assert "| `--buffer 2 --sample 1` | 1 |" in out
+    run = tmp_path / "s" / "CartPole-v1" / "buffer_2_sample_1__seed1"
+    config = json.loads((run / "config.json").read_text())["config"]
+    assert config["logdir"] == str(run) and config["buffer"] == 2 and config["total_steps"] == 600
+    assert json.loads((run / "summary.json").read_text())["steps"] == 600
+    before = {p: os.path.getmtime(tmp_path / "s" / p) for p in layout(tmp_path / "s")}
+    rc, out = run_sweep(tmp_path / "s", capsys)
+    assert rc == 0 and "0 runs to do (2 already finished)" in out
+    assert {p: os.path.getmtime(tmp_path / "s" / p) for p in layout(tmp_path / "s") if p != "summary.md"} == {
+        p: t for p, t in before.items() if p != "summary.md"
+    }
+
+
+def test_sweep_names_keep_signs():
+    assert sweep.run_name("--buffer 10 --log-std-init -0.5") == "buffer_10_log-std-init_-0.5"
+    assert sweep.run_name("--buffer 10 --log-std-init 0.5") != sweep.run_name("--buffer 10 --log-std-init -0.5")
+
+
+def monitor_without_times(run):
+    lines = (run / "monitor.csv").read_text().splitlines()[2:]
+    return [[x for i, x in enumerate(line.split(",")) if i != 2] for line in lines]  # all but t (wall time)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed (requirements-ray.txt)")
+def test_sweep_on_ray_gives_the_local_layout_and_numbers(tmp_path, capsys):
+    rc, _ = run_sweep(tmp_path / "local", capsys)
+    assert rc == 0
+    rc, _ = run_sweep(tmp_path / "ray", capsys, "--ray", "local")
+    assert rc == 0
+    assert layout(tmp_path / "local") == layout(tmp_path / "ray")
+    for run in ("buffer_0__seed1", "buffer_2_sample_1__seed1"):
+        for root in ("local", "ray"):
+            cfg = json.loads((tmp_path / root / "CartPole-v1" / run / "config.json").read_text())["config"]
+            assert cfg["logdir"] == str(tmp_path / root / "CartPole-v1" / run)
+        rows = [monitor_without_times(tmp_path / root / "CartPole-v1" / run) for root in ("local", "ray")]
+        assert rows[0] == rows[1]  # same seed, same returns and steps, wherever it ran
+
+
+def test_the_readme_names_only_functions_that_exist():
+    text = open(os.path.join(ROOT, "README.md")).read()
+    section = text.split("## Reading the code beside the paper")[1].split("\n## ")[0]
+    names = [n for n in re.findall(r"`((?:a2cer|nets|envs|plots)\.[A-Za-z_.]+)`", section) if not n.endswith(".py")]
+    assert len(names) >= 10
+    modules = {"a2cer": a2cer, "nets": __import__("nets"), "envs": __import__("envs"), "plots": plots}
+    for name in names:
+        obj = modules[name.split(".")[0]]
+        for part in name.split(".")[1:]:
+            assert hasattr(obj, part), f"README names {name}, which does not exist"
+            obj = getattr(obj, part)

@@ -774,26 +774,31 @@ def progress_row(step: int, update: int, progress: ProgressLine, recent: deque, 
     }
 
 
+def load_policy(path: str, nenvs: int, seed: int, env: str | None = None) -> tuple[Config, Envs, nets.ActorCritic]:
+    """The network and frozen env statistics of a checkpoint, with ``nenvs`` fresh envs seeded ``seed``."""
+    stored = read_checkpoint_config(path)
+    if env is not None and env != stored["env"]:
+        raise InputError(f"checkpoint {path} was trained on {stored['env']}, not {env}")
+    config = config_from_dict(stored, nenvs=nenvs, seed=seed)
+    envs, model = build(config, np.random.default_rng(seed), training=False)
+    load_into(path, model, None, envs)
+    return config, envs, model
+
+
 def evaluate(path: str, episodes: int, seed: int = 0, env: str | None = None) -> np.ndarray:
     """Run the saved policy's most likely action for ``episodes`` episodes; -> their raw returns.
 
     Normalisation statistics are the checkpoint's, frozen. Each of up to 16 parallel envs runs a
     fixed quota of episodes, so short episodes are not over-represented.
     """
-    stored = read_checkpoint_config(path)
-    if env is not None and env != stored["env"]:
-        raise InputError(f"checkpoint {path} was trained on {stored['env']}, not {env}")
     n = min(episodes, 16)
-    config = config_from_dict(stored, nenvs=n, seed=seed)
-    envs, model = build(config, np.random.default_rng(seed), training=False)
-    load_into(path, model, None, envs)
+    _, envs, model = load_policy(path, n, seed, env)
     quota = np.array([episodes // n + (i < episodes % n) for i in range(n)])
     returns: list[float] = []
     done_count = np.zeros(n, dtype=int)
     obs = envs.reset()
     while (done_count < quota).any():
-        head, _ = model.forward(envs.normalize_obs(obs))
-        step = envs.step(model.dist(head).mode())
+        step = envs.step(model.dist(model.policy(envs.normalize_obs(obs))).mode())
         for ret, _, thread in step.episodes:
             if done_count[thread] < quota[thread]:
                 returns.append(ret)
@@ -801,6 +806,55 @@ def evaluate(path: str, episodes: int, seed: int = 0, env: str | None = None) ->
         obs = step.obs
     envs.close()
     return np.array(returns)
+
+
+def record_gif(path: str, gif: str, seed: int = 0, max_frames: int = 500, every: int = 2) -> int:
+    """One episode of the saved policy (most likely action), every ``every``-th frame, as an animated GIF.
+
+    Frames come from ``render_mode="rgb_array"`` and are drawn with matplotlib's Pillow writer; the GIF
+    is written to a temporary file and renamed. -> the number of frames written.
+    """
+    import gymnasium as gym
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import PillowWriter
+
+    config, envs, model = load_policy(path, 1, seed)
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame renders off-screen; no display needed
+    try:
+        env = gym.make(config.env, render_mode="rgb_array")
+        fps = int(env.metadata.get("render_fps", 50))
+        obs, _ = env.reset(seed=seed)
+        frames = [env.render()]
+        for _ in range(max_frames):
+            action = model.dist(model.policy(envs.normalize_obs(np.asarray(obs, dtype=np.float64)[None]))).mode()[0]
+            if envs.action_kind == "continuous":
+                action = np.clip(action, envs.action_low, envs.action_high)
+            obs, _, terminated, truncated, _ = env.step(action)
+            frames.append(env.render())
+            if terminated or truncated:
+                break
+        env.close()
+    except Exception as e:  # no display library, no OpenGL for MuJoCo, ...
+        raise InputError(f"cannot render {config.env} ({type(e).__name__}: {e})") from None
+    envs.close()
+    frames = frames[::every]
+    height, width = frames[0].shape[:2]
+    fig = plt.figure(figsize=(width / 200, height / 200), dpi=100)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.axis("off")
+    image = ax.imshow(frames[0])
+    tmp = f"{gif}.tmp{os.getpid()}.gif"
+    writer = PillowWriter(fps=max(1, fps // every))
+    with writer.saving(fig, tmp, dpi=100):
+        for frame in frames:
+            image.set_data(frame)
+            writer.grab_frame()
+    plt.close(fig)
+    os.replace(tmp, gif)
+    return len(frames)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -848,6 +902,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="EPISODES",
         help="run the --load model (or <logdir>/model.npz) and report its return",
     )
+    parser.add_argument("--record", metavar="FILE.gif", help="with --eval: also save one episode as an animated GIF")
     return parser
 
 
@@ -879,7 +934,7 @@ def resume_config(logdir: str, **overrides) -> Config:
 
 def main(argv: list[str] | None = None) -> int:
     args = vars(build_parser().parse_args(argv))
-    episodes, resume_dir = args.pop("eval", None), args.pop("resume", None)
+    episodes, resume_dir, gif = args.pop("eval", None), args.pop("resume", None), args.pop("record", None)
     env_given = "env" in args
     if "hidden" in args:
         args["hidden"] = tuple(args["hidden"])
@@ -888,12 +943,16 @@ def main(argv: list[str] | None = None) -> int:
             config = resume_config(resume_dir, **args)
         else:
             config = preset_config(args.pop("env", Config.env), **args)
+        if gif and episodes is None:
+            raise InputError("--record goes with --eval: python a2cer.py --load MODEL --eval 1 --record FILE.gif")
         if episodes is not None:
             if episodes < 1:
                 raise InputError(f"--eval needs 1 or more episodes, got {episodes}")
             path = config.load or resolve(config).save
             returns = evaluate(path, episodes, config.seed, env=config.env if env_given else None)
             print(f"{path}: mean return {returns.mean():.2f} +/- {returns.std():.2f} over {len(returns)} episodes")
+            if gif:
+                print(f"wrote {gif} ({record_gif(path, gif, config.seed)} frames)")
             return 0
         summary = train(config)
     except InputError as e:

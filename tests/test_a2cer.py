@@ -417,3 +417,17 @@ def test_bench_json_keys():
     parts = result["replay_breakdown"]
     assert {"acting (forward + sampling)", "env stepping", "update forward/backward", "optimizer"} <= parts.keys()
     assert {"replay sampling"} <= parts.keys() and sum(parts.values()) == pytest.approx(1.0)
+
+
+def test_eval_records_an_animated_gif(tmp_path):
+    summary = a2cer.train(short_config(tmp_path, "run", total_steps=800))
+    gif = tmp_path / "policy.gif"
+    out = run_cli("--load", summary["model"], "--eval", "1", "--record", str(gif))
+    assert out.returncode == 0, out.stderr
+    assert f"wrote {gif}" in out.stdout
+    assert gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")
+    frames = int(out.stdout.split("(")[-1].split()[0])
+    assert frames > 3
+    assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
+    no_eval = run_cli("--load", summary["model"], "--record", str(gif))
+    assert no_eval.returncode == 2 and "--record goes with --eval" in no_eval.stderr

@@ -134,6 +134,20 @@ PRESETS: dict[str, dict] = {
     # Our tuning runs (README, "Results"; 3 seeds each of lr 1e-3, 2e-3 and 3e-3 with 8 envs): 8 envs,
     # lr 3e-3 decayed linearly, no entropy bonus, observation normalisation (on for MuJoCo anyway).
     "InvertedPendulum-v5": {"nenvs": 8, "lr": 3e-3, "lr_schedule": "linear", "ent_coef": 0.0, "norm_obs": True},
+    # Tianshou's MuJoCo A2C benchmark settings (16 envs x 5 steps, RMSProp lr 7e-4 decayed linearly,
+    # GAE 0.95, return normalisation, log-std initialised to -0.5), with the entropy bonus off: in our
+    # Hopper tuning runs (1M steps, seed 1) entropy 0.01 ended at 901, entropy 0 at 998.
+    **{
+        env: {
+            "gae_lambda": 0.95,
+            "lr_schedule": "linear",
+            "norm_obs": True,
+            "norm_reward": True,
+            "log_std_init": -0.5,
+            "ent_coef": 0.0,
+        }
+        for env in ("Hopper-v5", "HalfCheetah-v5", "Humanoid-v5")
+    },
 }
 
 

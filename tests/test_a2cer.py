@@ -335,6 +335,14 @@ def test_learning_cartpole_with_replay(tmp_path):
     assert a2cer.train(config)["return_mean_100"] > 120
 
 
+@pytest.mark.parametrize("env", ["InvertedPendulum-v5", "Hopper-v5", "HalfCheetah-v5", "Humanoid-v5"])
+def test_mujoco_envs_train_a_few_updates(tmp_path, env):
+    summary = a2cer.train(short_config(tmp_path, "r", env=env, total_steps=240, buffer=2, sample=1))
+    assert summary["steps"] == 240 and summary["updates"] == 240 // (a2cer.preset_config(env).nenvs * 5)
+    with np.load(summary["model"]) as data:
+        assert all(np.isfinite(data[k]).all() for k in data.files if k.startswith("param/"))
+
+
 def test_mujoco_smoke(tmp_path):
     summary = a2cer.train(short_config(tmp_path, "ip", env="InvertedPendulum-v5", total_steps=800, buffer=2, sample=1))
     assert summary["steps"] == 800
@@ -392,10 +400,26 @@ def test_every_config_field_has_help():
         assert flag in help_text
 
 
-def test_explicit_flags_override_the_preset():
-    assert a2cer.preset_config("CartPole-v1").nenvs == 8
-    assert a2cer.preset_config("CartPole-v1", nenvs=4).nenvs == 4
-    assert a2cer.preset_config("Hopper-v5").nenvs == Config.nenvs
+@pytest.mark.parametrize("env", sorted(a2cer.PRESETS))
+def test_each_paper_env_resolves_to_its_preset(env):
+    config = a2cer.preset_config(env)
+    for key, value in a2cer.PRESETS[env].items():
+        assert getattr(config, key) == value, (env, key)
+    assert a2cer.preset_config(env, nenvs=3).nenvs == 3  # an explicit flag wins
+
+
+def test_presets_cover_the_papers_envs():
+    paper = {"CartPole-v1", "MountainCar-v0", "InvertedPendulum-v5", "Hopper-v5", "HalfCheetah-v5", "Humanoid-v5"}
+    assert paper <= set(a2cer.PRESETS)
+
+
+def test_cli_records_the_preset_and_the_override(tmp_path):
+    out = run_cli("--env", "Hopper-v5", "--total-steps", "160", "--ent-coef", "0.02", "--logdir", str(tmp_path / "r"))
+    assert out.returncode == 0, out.stderr
+    assert "preset for Hopper-v5" in out.stdout
+    doc = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert doc["preset"] == a2cer.PRESETS["Hopper-v5"]
+    assert doc["config"]["ent_coef"] == 0.02 and doc["config"]["gae_lambda"] == 0.95
 
 
 def test_learning_rate_schedules():

@@ -206,7 +206,10 @@ def main(argv: list[str] | None = None) -> int:
         store(job.run_dir, with_real_paths(files, job.run_dir))
         status = "ok" if rc == 0 else f"FAILED (exit {rc}, see {job.run_dir}/stdout.log)"
         failed += [job.run_dir] if rc != 0 else []
-        print(f"[{i}/{len(jobs)}] {time.time() - t0:7.0f}s  {job.env}  {os.path.basename(job.run_dir)}  {status}")
+        print(
+            f"[{i}/{len(jobs)}] {time.time() - t0:7.0f}s  {job.env}  {os.path.basename(job.run_dir)}  {status}",
+            flush=True,
+        )
     if failed:
         print(f"sweep.py: {len(failed)} runs failed: {failed}", file=sys.stderr)
         return 1

@@ -10,7 +10,7 @@ its whole life and the optimizer can update them in place.
 Example:
     >>> import numpy as np
     >>> rng = np.random.default_rng(0)
-    >>> model = ActorCritic(obs_dim=4, action_kind="discrete", action_dim=2, rng=rng)
+    >>> model = ActorCritic(obs_shape=4, action_kind="discrete", action_dim=2, rng=rng)
     >>> logits, values = model.forward(np.zeros((3, 4)))
     >>> logits.shape, values.shape
     ((3, 2), (3,))
@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -88,39 +89,73 @@ class ReLU:
 ACTIVATIONS = {"tanh": Tanh, "relu": ReLU}
 
 
-class MLP:
-    """Linear layers of ``sizes`` with an activation after each one but the last (unless ``final_act``).
+class Conv2d:
+    """2-D convolution (cross-correlation), no padding. x: (B, C, H, W) -> out: (B, F, H', W').
 
-    ``sizes = [n_in, h1, ..., n_out]``; x: (B, n_in) -> out: (B, n_out). Parameters are keyed
-    ``"<i>.W"``, ``"<i>.b"`` with ``i`` the index of the linear layer.
+    H' = (H - k) // stride + 1 (likewise W'); W: (F, C, k, k), b: (F,). Forward is im2col: a strided
+    window view of x (``sliding_window_view``, no copy) contracted with W. Backward contracts dout with
+    the same windows for dW, and for dx adds dout x W back onto every input position a window covered
+    (col2im, one strided slice per kernel offset). Orthogonal init on the (C k k, F) matrix, as baselines.
     """
 
     def __init__(
-        self,
-        sizes: list[int],
-        rng: np.random.Generator,
-        activation: str = "tanh",
-        gains: list[float] | None = None,
-        final_act: bool = False,
-        dtype=np.float64,
+        self, c_in: int, c_out: int, k: int, stride: int, gain: float, rng: np.random.Generator, dtype=np.float64
     ):
-        gains = gains or [np.sqrt(2.0)] * (len(sizes) - 1)
-        self.layers: list = []
-        self.linears: list[Linear] = []
-        for i, (n_in, n_out, gain) in enumerate(zip(sizes[:-1], sizes[1:], gains, strict=True)):
-            linear = Linear(n_in, n_out, gain, rng, dtype)
-            self.layers.append(linear)
-            self.linears.append(linear)
-            if final_act or i < len(sizes) - 2:
-                self.layers.append(ACTIVATIONS[activation]())
+        self.k, self.stride = k, stride
+        w = orthogonal((c_in * k * k, c_out), gain, rng).T.reshape(c_out, c_in, k, k)
+        self.params = {"W": w.astype(dtype), "b": np.zeros(c_out, dtype=dtype)}
+        self.grads = {name: np.zeros_like(v) for name, v in self.params.items()}
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        s = self.stride
+        self.x_shape = x.shape
+        self.windows = sliding_window_view(x, (self.k, self.k), axis=(2, 3))[:, :, ::s, ::s]  # (B, C, H', W', k, k)
+        out = np.tensordot(self.windows, self.params["W"], axes=([1, 4, 5], [1, 2, 3]))  # (B, H', W', F)
+        return out.transpose(0, 3, 1, 2) + self.params["b"][:, None, None]
+
+    def backward(self, dout: np.ndarray) -> np.ndarray:
+        k, s = self.k, self.stride
+        self.grads["W"][...] = np.tensordot(dout, self.windows, axes=([0, 2, 3], [0, 2, 3]))  # (F, C, k, k)
+        np.sum(dout, axis=(0, 2, 3), out=self.grads["b"])
+        d_windows = np.tensordot(dout, self.params["W"], axes=([1], [0]))  # (B, H', W', C, k, k)
+        d_windows = d_windows.transpose(0, 3, 1, 2, 4, 5)  # (B, C, H', W', k, k)
+        dx = np.zeros(self.x_shape, dtype=dout.dtype)
+        h_out, w_out = dout.shape[2:]
+        for i in range(k):  # col2im: window offset (i, j) of output (h, w) is input (h s + i, w s + j)
+            for j in range(k):
+                dx[:, :, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_windows[..., i, j]
+        return dx
+
+
+class Flatten:
+    """(B, ...) -> (B, prod(...)); backward restores the shape."""
+
+    params: dict = {}
+    grads: dict = {}
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        self.shape = x.shape
+        return x.reshape(x.shape[0], -1)
+
+    def backward(self, dout: np.ndarray) -> np.ndarray:
+        return dout.reshape(self.shape)
+
+
+class Sequential:
+    """Layers applied in order. Parameters are keyed ``"<i>.W"``, ``"<i>.b"``, ``i`` the index of the
+    layer among those that have parameters; ``mlp`` and ``cnn`` build the two kinds this project uses."""
+
+    def __init__(self, layers: list):
+        self.layers = layers
+        self.param_layers = [layer for layer in layers if layer.params]
 
     @property
     def params(self) -> dict[str, np.ndarray]:
-        return {f"{i}.{k}": v for i, linear in enumerate(self.linears) for k, v in linear.params.items()}
+        return {f"{i}.{k}": v for i, layer in enumerate(self.param_layers) for k, v in layer.params.items()}
 
     @property
     def grads(self) -> dict[str, np.ndarray]:
-        return {f"{i}.{k}": v for i, linear in enumerate(self.linears) for k, v in linear.grads.items()}
+        return {f"{i}.{k}": v for i, layer in enumerate(self.param_layers) for k, v in layer.grads.items()}
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         for layer in self.layers:
@@ -131,6 +166,48 @@ class MLP:
         for layer in reversed(self.layers):
             dout = layer.backward(dout)
         return dout
+
+
+def mlp(
+    sizes: list[int],
+    rng: np.random.Generator,
+    activation: str = "tanh",
+    final_act: bool = False,
+    dtype=np.float64,
+) -> Sequential:
+    """Linear layers of ``sizes = [n_in, h1, ..., n_out]``, gain sqrt(2), with an activation after each
+    one but the last (unless ``final_act``). x: (B, n_in) -> (B, n_out)."""
+    layers: list = []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        layers.append(Linear(n_in, n_out, np.sqrt(2.0), rng, dtype))
+        if final_act or i < len(sizes) - 2:
+            layers.append(ACTIVATIONS[activation]())
+    return Sequential(layers)
+
+
+NATURE_CONV = ((32, 8, 4), (64, 4, 2), (64, 3, 1))
+"""(filters, kernel, stride) of the Nature-DQN torso (Mnih et al. 2015), also OpenAI baselines' A2C."""
+
+
+def cnn(
+    obs_shape: tuple[int, int, int],
+    rng: np.random.Generator,
+    conv: tuple[tuple[int, int, int], ...] = NATURE_CONV,
+    hidden: tuple[int, ...] = (512,),
+    dtype=np.float64,
+) -> Sequential:
+    """Conv layers (ReLU after each), flatten, dense ``hidden`` layers (ReLU), gain sqrt(2).
+
+    x: (B, C, H, W) -> (B, hidden[-1]); with the defaults (B, 4, 84, 84) -> (B, 512), the Nature torso.
+    """
+    (c, h, w), layers = obs_shape, []
+    for filters, k, stride in conv:
+        layers += [Conv2d(c, filters, k, stride, np.sqrt(2.0), rng, dtype), ReLU()]
+        c, h, w = filters, (h - k) // stride + 1, (w - k) // stride + 1
+        if min(h, w) < 1:
+            raise ValueError(f"observations of shape {obs_shape} are too small for the conv layers {conv}")
+    layers.append(Flatten())
+    return Sequential(layers + mlp([c * h * w, *hidden], rng, "relu", final_act=True, dtype=dtype).layers)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -211,20 +288,23 @@ class DiagGaussian:
 
 
 class ActorCritic:
-    """Observations -> MLP trunk(s) -> a policy head and a value head.
+    """Observations -> trunk(s) -> a policy head and a value head.
 
-    ``arch="shared"``: one trunk feeds both heads (A2C as the paper's Sec. II describes it);
-    ``arch="separate"``: a policy trunk and a value trunk (the MLP default of Stable-Baselines3).
-    The policy head gives logits (``action_kind="discrete"``) or the Gaussian mean (``"continuous"``,
-    with a state-independent ``log_std`` parameter initialised to ``log_std_init``). Heads use
-    orthogonal init with gain 0.01 (policy) and 1.0 (value), hidden layers sqrt(2), as in baselines.
+    The trunk is an MLP of ``hidden`` sizes for vector observations (``obs_shape`` an int), or for
+    image observations (``obs_shape = (C, H, W)``, pixels in [0, 255]) the ``cnn`` torso scaled to
+    [0, 1], then dense ``hidden`` layers. ``arch="shared"``: one trunk feeds both heads (A2C as the
+    paper's Sec. II describes it, and baselines' Atari default); ``arch="separate"``: a policy trunk and
+    a value trunk (the MLP default of Stable-Baselines3). The policy head gives logits
+    (``action_kind="discrete"``) or the Gaussian mean (``"continuous"``, with a state-independent
+    ``log_std`` parameter initialised to ``log_std_init``). Heads use orthogonal init with gain 0.01
+    (policy) and 1.0 (value), hidden layers sqrt(2), as in baselines.
 
-    obs: (B, obs_dim) -> head: (B, action_dim), values: (B,)
+    obs: (B, obs_dim) or (B, C, H, W) -> head: (B, action_dim), values: (B,)
     """
 
     def __init__(
         self,
-        obs_dim: int,
+        obs_shape: int | tuple[int, int, int],
         action_kind: Literal["discrete", "continuous"],
         action_dim: int,
         rng: np.random.Generator,
@@ -233,6 +313,7 @@ class ActorCritic:
         activation: str = "tanh",
         log_std_init: float = 0.0,
         dtype=np.float64,
+        conv: tuple[tuple[int, int, int], ...] = NATURE_CONV,
     ):
         if arch not in ("shared", "separate"):
             raise ValueError(f"arch must be 'shared' or 'separate', got {arch!r}")
@@ -241,11 +322,13 @@ class ActorCritic:
         self.action_kind = action_kind
         self.arch = arch
         self.dtype = np.dtype(dtype)
-        trunk = [obs_dim, *hidden]
-        feat = trunk[-1]
+        self.images = isinstance(obs_shape, tuple)
+        feat = hidden[-1]
 
-        def make_trunk():
-            return MLP(trunk, rng, activation, final_act=True, dtype=dtype)
+        def make_trunk() -> Sequential:
+            if self.images:
+                return cnn(obs_shape, rng, conv, hidden, dtype)
+            return mlp([obs_shape, *hidden], rng, activation, final_act=True, dtype=dtype)
 
         self.pi_trunk = make_trunk()
         self.v_trunk = self.pi_trunk if arch == "shared" else make_trunk()
@@ -254,13 +337,13 @@ class ActorCritic:
 
         layers = {"pi_head": self.pi_head, "v_head": self.v_head}
         trunks = {"trunk": self.pi_trunk} if arch == "shared" else {"pi_trunk": self.pi_trunk, "v_trunk": self.v_trunk}
-        for name, mlp in trunks.items():
-            layers.update({f"{name}.{i}": linear for i, linear in enumerate(mlp.linears)})
+        for name, trunk in trunks.items():
+            layers.update({f"{name}.{i}": layer for i, layer in enumerate(trunk.param_layers)})
         self.pack(layers, action_dim if action_kind == "continuous" else 0)
         if action_kind == "continuous":
             self.params["log_std"][...] = log_std_init
 
-    def pack(self, layers: dict[str, Linear], n_log_std: int) -> None:
+    def pack(self, layers: dict[str, Linear | Conv2d], n_log_std: int) -> None:
         """Put all parameters in one contiguous vector ``flat_params`` (gradients: ``flat_grads``).
 
         ``params`` and ``grads`` (keyed ``"<layer>.W"`` etc.) and the layers' own dicts become views
@@ -283,21 +366,26 @@ class ActorCritic:
             self.params["log_std"] = self.flat_params[offset:]
             self.grads["log_std"] = self.flat_grads[offset:]
 
+    def input(self, obs: np.ndarray) -> np.ndarray:
+        """Observations in the network's dtype; image pixels scaled from [0, 255] to [0, 1]."""
+        x = np.asarray(obs, dtype=self.dtype)
+        return x * self.dtype.type(1.0 / 255.0) if self.images else x
+
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """obs: (B, obs_dim) -> (policy head output (B, action_dim), values (B,)); keeps caches."""
-        obs = np.asarray(obs, dtype=self.dtype)
+        """obs: (B, *obs_shape) -> (policy head output (B, action_dim), values (B,)); keeps caches."""
+        obs = self.input(obs)
         h_pi = self.pi_trunk.forward(obs)
         h_v = h_pi if self.arch == "shared" else self.v_trunk.forward(obs)
         return self.pi_head.forward(h_pi), self.v_head.forward(h_v)[:, 0]
 
     def policy(self, obs: np.ndarray) -> np.ndarray:
-        """The policy head alone, for acting: obs (B, obs_dim) -> (B, action_dim). Overwrites the cache."""
-        obs = np.asarray(obs, dtype=self.dtype)
+        """The policy head alone, for acting: obs (B, *obs_shape) -> (B, action_dim). Overwrites the cache."""
+        obs = self.input(obs)
         return self.pi_head.forward(self.pi_trunk.forward(obs))
 
     def value(self, obs: np.ndarray) -> np.ndarray:
-        """V(s) alone, for bootstrapping: obs (B, obs_dim) -> (B,). Overwrites the forward cache."""
-        obs = np.asarray(obs, dtype=self.dtype)
+        """V(s) alone, for bootstrapping: obs (B, *obs_shape) -> (B,). Overwrites the forward cache."""
+        obs = self.input(obs)
         return self.v_head.forward(self.v_trunk.forward(obs))[:, 0]
 
     def dist(self, head: np.ndarray) -> Categorical | DiagGaussian:
@@ -351,7 +439,7 @@ def a2c_loss(
     constant: when ``advantages`` is None it is ``R - V(s)`` from this forward pass, with no gradient
     through it. ``weights`` (B,) default to 1 (on-policy); V-trace passes truncated importance weights.
 
-    obs: (B, obs_dim), actions: (B,) or (B, D), returns / advantages / weights: (B,).
+    obs: (B, *obs_shape), actions: (B,) or (B, D), returns / advantages / weights: (B,).
     """
     cast = model.dtype.type
     returns = returns.astype(cast, copy=False)  # compute in the model's dtype (float32 is faster)

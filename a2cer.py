@@ -48,7 +48,7 @@ from typing import Literal
 import numpy as np
 
 import nets
-from envs import Envs, InputError, check_env_id, is_mujoco
+from envs import Envs, InputError, atari_wrappers, check_env_id, is_mujoco
 
 
 @dataclass
@@ -93,6 +93,8 @@ class Config:
     """RMSProp smoothing constant alpha."""
     rms_eps: float = 1e-5
     """RMSProp epsilon (added outside the square root, as in PyTorch)."""
+    rms_tf_like: bool = False
+    """TensorFlow's RMSProp instead: v starts at 1, eps inside the square root (stabler on Atari)."""
     log_std_init: float = 0.0
     """Initial log standard deviation of the Gaussian policy (continuous actions)."""
     hidden: tuple[int, ...] = (64, 64)
@@ -136,7 +138,7 @@ PRESETS: dict[str, dict] = {
     "InvertedPendulum-v5": {"nenvs": 8, "lr": 3e-3, "lr_schedule": "linear", "ent_coef": 0.0, "norm_obs": True},
     # Tianshou's MuJoCo A2C benchmark settings (16 envs x 5 steps, RMSProp lr 7e-4 decayed linearly,
     # GAE 0.95, return normalisation, log-std initialised to -0.5), with the entropy bonus off: in our
-    # Hopper tuning runs (1M steps, seed 1) entropy 0.01 ended at 901, entropy 0 at 998.
+    # Hopper tuning runs (1M steps, seed 1) entropy 0.01 ended at a running mean of 883, entropy 0 at 999.
     **{
         env: {
             "gae_lambda": 0.95,
@@ -147,6 +149,13 @@ PRESETS: dict[str, dict] = {
             "ent_coef": 0.0,
         }
         for env in ("Hopper-v5", "HalfCheetah-v5", "Humanoid-v5")
+    },
+    # OpenAI baselines' Atari A2C (Sec. IV-A's baseline): the Nature CNN shared by policy and value,
+    # dense 512, TensorFlow's RMSProp, and the baselines defaults otherwise (16 envs x 5 steps, lr 7e-4,
+    # entropy 0.01). With PyTorch's RMSProp the first updates collapsed the policy's entropy to 0.
+    **{
+        f"{game}NoFrameskip-v4": {"arch": "shared", "hidden": (512,), "rms_tf_like": True}
+        for game in ("Pong", "Breakout", "BeamRider")
     },
 }
 
@@ -224,7 +233,7 @@ class Trajectories:
     the bootstrap observation s_t.
     """
 
-    obs: np.ndarray  # (N, M, T + 1, obs_dim) raw observations
+    obs: np.ndarray  # (N, M, T + 1, *obs_shape) raw observations (uint8 images, float64 vectors)
     actions: np.ndarray  # (N, M, T) ints, or (N, M, T, action_dim) unclipped Gaussian samples
     rewards: np.ndarray  # (N, M, T) training rewards (scaled if --norm-reward)
     terminated: np.ndarray  # (N, M, T) bool
@@ -234,11 +243,12 @@ class Trajectories:
     returns: np.ndarray  # (N, M, T) R computed when the trajectory was collected
 
     @classmethod
-    def zeros(cls, n: int, m: int, t: int, obs_dim: int, envs: Envs) -> Trajectories:
+    def zeros(cls, n: int, m: int, t: int, envs: Envs) -> Trajectories:
+        """Zeroed storage for the observations and actions of ``envs``."""
         continuous = envs.action_kind == "continuous"
         action_shape, action_dtype = ((envs.action_dim,), np.float64) if continuous else ((), np.int64)
         return cls(
-            obs=np.zeros((n, m, t + 1, obs_dim)),
+            obs=np.zeros((n, m, t + 1, *envs.obs_shape), dtype=envs.obs_dtype),
             actions=np.zeros((n, m, t, *action_shape), dtype=action_dtype),
             rewards=np.zeros((n, m, t)),
             terminated=np.zeros((n, m, t), dtype=bool),
@@ -278,9 +288,9 @@ class ReplayBuffer:
     each draw); with uniform keys it is a uniformly random subset.
     """
 
-    def __init__(self, capacity: int, n: int, t: int, obs_dim: int, envs: Envs):
+    def __init__(self, capacity: int, n: int, t: int, envs: Envs):
         self.capacity = capacity
-        self.data = Trajectories.zeros(n, capacity, t, obs_dim, envs)
+        self.data = Trajectories.zeros(n, capacity, t, envs)
         self.pos = 0
         self.size = 0
 
@@ -535,7 +545,7 @@ def collect(
         obs = result.obs
     seg.obs[:, 0, nsteps] = obs
     # V(s_0..s_t) in one batch: R <- V(s_t) at the end, and V(final obs) where a time limit cut an episode.
-    values = model.value(envs.normalize_obs(seg.obs[:, 0]).reshape(-1, envs.obs_dim)).reshape(-1, nsteps + 1)
+    values = model.value(envs.normalize_obs(seg.obs[:, 0]).reshape(-1, *envs.obs_shape)).reshape(-1, nsteps + 1)
     seg.returns[:, 0] = nstep_returns(
         seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], config.gamma, config.gae_lambda
     )
@@ -569,11 +579,11 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
     Targets are the stored returns (``--correction none``, as the paper) or V-trace targets recomputed
     with the current network (``--correction vtrace``). Autoreset steps are left out.
     """
-    obs = envs.normalize_obs(batch.obs)  # (N, M, T + 1, obs_dim)
+    obs = envs.normalize_obs(batch.obs)  # (N, M, T + 1, *obs_shape)
     returns, advantages, weights = batch.returns, None, None
     if config.correction == "vtrace":
-        n, m, t1, obs_dim = obs.shape
-        head, values = model.forward(obs.reshape(-1, obs_dim))
+        n, m, t1 = obs.shape[:3]
+        head, values = model.forward(obs.reshape(-1, *envs.obs_shape))
         head = head.reshape(n, m, t1, -1)[:, :, :-1].reshape(n * m * (t1 - 1), -1)
         logp = model.dist(head).log_prob(batch.actions.reshape(n * m * (t1 - 1), *batch.actions.shape[3:]))
         log_ratio = logp.reshape(n, m, t1 - 1) - batch.logp
@@ -583,7 +593,7 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
     valid = batch.valid
     info = nets.a2c_loss(
         model,
-        obs[:, :, :-1][valid],  # (B, obs_dim), B = valid steps of the minibatch
+        obs[:, :, :-1][valid],  # (B, *obs_shape), B = valid steps of the minibatch
         batch.actions[valid],
         returns[valid],
         advantages=None if advantages is None else advantages[valid],
@@ -617,7 +627,7 @@ def build(config: Config, rng: np.random.Generator, training: bool = True) -> tu
     envs = Envs(config.env, config.nenvs, config.seed, config.norm_obs, config.norm_reward, config.gamma)
     envs.training = training
     model = nets.ActorCritic(
-        envs.obs_dim,
+        envs.obs_shape if envs.images else envs.obs_shape[0],
         envs.action_kind,
         envs.action_dim,
         rng,
@@ -632,7 +642,7 @@ def build(config: Config, rng: np.random.Generator, training: bool = True) -> tu
 
 def make_optimizer(model: nets.ActorCritic, config: Config) -> nets.RMSProp:
     """RMSProp over the model's one flat parameter vector (ActorCritic.pack)."""
-    return nets.RMSProp({"all": model.flat_params}, config.lr, config.rms_alpha, config.rms_eps)
+    return nets.RMSProp({"all": model.flat_params}, config.lr, config.rms_alpha, config.rms_eps, config.rms_tf_like)
 
 
 def read_checkpoint_config(path: str) -> dict:
@@ -690,8 +700,8 @@ def train(config: Config) -> dict:
     envs, model = build(config, rng)
     opt = make_optimizer(model, config)
     n, t = config.nenvs, config.nsteps
-    seg = Trajectories.zeros(n, 1, t, envs.obs_dim, envs)
-    replay = ReplayBuffer(config.buffer, n, t, envs.obs_dim, envs) if config.buffer > 0 else None
+    seg = Trajectories.zeros(n, 1, t, envs)
+    replay = ReplayBuffer(config.buffer, n, t, envs) if config.buffer > 0 else None
     step = update = 0
     if config.load or config.resume:
         extra = load_into(config.save if config.resume else config.load, model, opt, envs)
@@ -738,7 +748,7 @@ def train(config: Config) -> dict:
             except FloatingPointError as e:
                 kept = f"the last good checkpoint is {config.save}" if os.path.exists(config.save) else "none saved"
                 raise FloatingPointError(f"training diverged at update {update} (step {step:,}): {e}; {kept}") from None
-            envs.update_obs_stats(seg.obs[:, 0, :-1].reshape(-1, envs.obs_dim))
+            envs.update_obs_stats(seg.obs[:, 0, :-1].reshape(-1, *envs.obs_shape))
             if update % config.log_interval == 0 or update == n_updates:
                 log.row(progress_row(step, update, progress, recent, stats))
             if update % config.save_interval == 0:
@@ -838,12 +848,15 @@ def record_gif(path: str, gif: str, seed: int = 0, max_frames: int = 500, every:
     config, envs, model = load_policy(path, 1, seed)
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame renders off-screen; no display needed
     try:
-        env = gym.make(config.env, render_mode="rgb_array")
+        kwargs, wrappers = atari_wrappers(config.env)
+        env = gym.make(config.env, render_mode="rgb_array", **kwargs)
+        for wrap in wrappers:  # the same preprocessing as training (Atari)
+            env = wrap(env)
         fps = int(env.metadata.get("render_fps", 50))
         obs, _ = env.reset(seed=seed)
         frames = [env.render()]
         for _ in range(max_frames):
-            action = model.dist(model.policy(envs.normalize_obs(np.asarray(obs, dtype=np.float64)[None]))).mode()[0]
+            action = model.dist(model.policy(envs.normalize_obs(np.asarray(obs, dtype=envs.obs_dtype)[None]))).mode()[0]
             if envs.action_kind == "continuous":
                 action = np.clip(action, envs.action_low, envs.action_high)
             obs, _, terminated, truncated, _ = env.step(action)

@@ -62,8 +62,8 @@ class Trainer:
         self.envs, self.model = a2cer.build(self.config, self.rng)
         self.opt = a2cer.make_optimizer(self.model, self.config)
         n, t = config.nenvs, config.nsteps
-        self.seg = a2cer.Trajectories.zeros(n, 1, t, self.envs.obs_dim, self.envs)
-        self.replay = a2cer.ReplayBuffer(config.buffer, n, t, self.envs.obs_dim, self.envs) if config.buffer else None
+        self.seg = a2cer.Trajectories.zeros(n, 1, t, self.envs)
+        self.replay = a2cer.ReplayBuffer(config.buffer, n, t, self.envs) if config.buffer else None
         self.times: dict[str, float] = defaultdict(float)
         self.envs.step = timed(self.envs.step, self.times, "env stepping")
         self.opt.step = timed(self.opt.step, self.times, "optimizer")
@@ -80,7 +80,7 @@ class Trainer:
             batch = a2cer.minibatch(self.seg, self.replay, self.rng, c)
             t2 = time.perf_counter()
             a2cer.learn(self.model, self.opt, self.envs, batch, c)
-            self.envs.update_obs_stats(self.seg.obs[:, 0, :-1].reshape(-1, self.envs.obs_dim))
+            self.envs.update_obs_stats(self.seg.obs[:, 0, :-1].reshape(-1, *self.envs.obs_shape))
             t3 = time.perf_counter()
             times["acting (forward + sampling)"] += (t1 - t0) - (times["env stepping"] - env_before)
             times["replay sampling"] += t2 - t1

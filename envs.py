@@ -32,6 +32,14 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
+
+try:  # Atari is an optional extra (requirements-atari.txt)
+    import ale_py
+
+    gym.register_envs(ale_py)
+except ImportError:
+    ale_py = None
 
 
 class InputError(ValueError):
@@ -44,25 +52,52 @@ def is_mujoco(env_id: str) -> bool:
     return isinstance(spec.entry_point, str) and "gymnasium.envs.mujoco" in spec.entry_point
 
 
+def is_atari(env_id: str) -> bool:
+    """True for the Arcade Learning Environment games (PongNoFrameskip-v4, ALE/Pong-v5, ...)."""
+    spec = check_env_id(env_id)
+    return isinstance(spec.entry_point, str) and spec.entry_point.startswith("ale_py")
+
+
 def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     """The registry entry of ``env_id``, or an InputError naming the closest registered ids."""
     try:
         return gym.spec(env_id)
     except gym.error.Error:
+        if ale_py is None and (env_id.startswith("ALE/") or "NoFrameskip" in env_id):
+            raise InputError(f"{env_id} is an Atari game: pip install -r requirements-atari.txt") from None
         close = difflib.get_close_matches(env_id, list(gym.registry), n=4, cutoff=0.5)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
         raise InputError(f"unknown environment id {env_id!r}{hint}") from None
+
+
+def atari_wrappers(env_id: str) -> tuple[dict, list]:
+    """(make kwargs, wrappers) of the DeepMind preprocessing for an Atari id, nothing for other ids.
+
+    No-op starts (up to 30), frame skip 4 with max-pooling of the last two frames, 84x84 grayscale,
+    a stack of the last 4 frames: (4, 84, 84) uint8. The emulator's own frame skip is turned off so
+    that the wrapper's applies. Episodic life and reward clipping are done by ``Envs`` (training only).
+    """
+    if not is_atari(env_id):
+        return {}, []
+    wrappers = [
+        lambda env: AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84),
+        lambda env: FrameStackObservation(env, 4),
+    ]
+    return {"frameskip": 1}, wrappers
 
 
 def make_vector_env(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
     """Gymnasium's NumPy vector env where the id has one (CartPole), a ``SyncVectorEnv`` otherwise."""
     spec = check_env_id(env_id)
     mode = "vector_entry_point" if spec.vector_entry_point is not None else "sync"
+    kwargs, wrappers = atari_wrappers(env_id)
+    if wrappers:
+        kwargs["wrappers"] = wrappers
     try:
-        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode)
+        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, **kwargs)
     except gym.error.DependencyNotInstalled as e:
-        extra = "mujoco" if is_mujoco(env_id) else "the extra it names"
-        raise InputError(f"{env_id} needs {extra}: pip install -r requirements.txt ({e})") from None
+        need = "pip install -r requirements-atari.txt" if wrappers else "pip install -r requirements.txt"
+        raise InputError(f"{env_id} needs a package that is not installed: {need} ({e})") from None
 
 
 class RunningMeanStd:
@@ -91,11 +126,11 @@ class StepResult:
     """What one lock-step of all N members returns (N = number of threads)."""
 
     obs: np.ndarray
-    """(N, obs_dim) raw observations; after a done, the episode's final observation."""
+    """(N, *obs_shape) raw observations; after a done, the episode's final observation."""
     reward: np.ndarray
     """(N,) rewards used for training (scaled when reward scaling is on)."""
     terminated: np.ndarray
-    """(N,) bool: the episode ended in a terminal state (R = 0 after it)."""
+    """(N,) bool: the episode ended in a terminal state, or (Atari, training) a life was lost: R = 0 after it."""
     truncated: np.ndarray
     """(N,) bool: the episode hit its time limit (bootstrap from V(final obs), not 0)."""
     reset_step: np.ndarray
@@ -130,8 +165,11 @@ class Envs:
         self.num_envs = num_envs
         self.seed = seed
         obs_space, act_space = self.env.single_observation_space, self.env.single_action_space
-        if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
-            raise InputError(f"{env_id} has observation space {obs_space}; supported: a 1-D Box")
+        self.images = isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 3 and obs_space.dtype == np.uint8
+        if not (isinstance(obs_space, spaces.Box) and (len(obs_space.shape) == 1 or self.images)):
+            raise InputError(f"{env_id} has observation space {obs_space}; supported: a 1-D Box, uint8 images")
+        if self.images and norm_obs:
+            raise InputError(f"{env_id} has image observations (scaled to [0, 1]): drop --norm-obs")
         if isinstance(act_space, spaces.Discrete):
             self.action_kind, self.action_dim = "discrete", int(act_space.n)
         elif isinstance(act_space, spaces.Box) and len(act_space.shape) == 1:
@@ -139,10 +177,13 @@ class Envs:
             self.action_low, self.action_high = act_space.low, act_space.high
         else:
             raise InputError(f"{env_id} has action space {act_space}; supported: Discrete and a 1-D Box")
-        self.obs_dim = int(obs_space.shape[0])
+        self.obs_shape: tuple[int, ...] = tuple(int(d) for d in obs_space.shape)
+        self.obs_dtype = np.uint8 if self.images else np.float64  # images stay uint8, 8x smaller in replay
+        self.atari = is_atari(env_id)
+        self.lives = np.zeros(num_envs, dtype=np.int64)
         self.gamma = gamma
         self.training = True
-        self.obs_rms = RunningMeanStd((self.obs_dim,)) if norm_obs else None
+        self.obs_rms = RunningMeanStd(self.obs_shape) if norm_obs else None
         self.ret_rms = RunningMeanStd() if norm_reward else None
         self.discounted_return = np.zeros(num_envs)
         self.episode_return = np.zeros(num_envs)
@@ -150,19 +191,20 @@ class Envs:
         self.prev_done = np.zeros(num_envs, dtype=bool)
 
     def reset(self) -> np.ndarray:
-        """Start every member's first episode. -> (N, obs_dim) raw observations."""
-        obs, _ = self.env.reset(seed=self.seed)  # SyncVectorEnv seeds member i with seed + i
+        """Start every member's first episode. -> (N, *obs_shape) raw observations."""
+        obs, info = self.env.reset(seed=self.seed)  # SyncVectorEnv seeds member i with seed + i
         self.episode_return[:] = 0.0
         self.episode_length[:] = 0
         self.discounted_return[:] = 0.0
         self.prev_done[:] = False
-        return np.asarray(obs, dtype=np.float64)
+        self.lives[:] = info.get("lives", 0)
+        return np.asarray(obs, dtype=self.obs_dtype)
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step every member once. actions: (N,) ints or (N, action_dim) unclipped Gaussian samples."""
         if self.action_kind == "continuous":
             actions = np.clip(actions, self.action_low, self.action_high)
-        obs, reward, terminated, truncated, _ = self.env.step(actions)
+        obs, reward, terminated, truncated, info = self.env.step(actions)
         reward = np.asarray(reward, dtype=np.float64)
         terminated, truncated = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
         reset_step = self.prev_done.copy()
@@ -177,9 +219,16 @@ class Envs:
         self.episode_return[done] = 0.0
         self.episode_length[done] = 0
 
+        if self.atari and self.training:
+            # DeepMind training conventions: a lost life is terminal for the returns (the game goes on,
+            # so no reset step follows), and rewards are clipped to their sign; monitor.csv keeps the score.
+            lives = np.asarray(info["lives"], dtype=np.int64)
+            terminated = terminated | ((lives < self.lives) & ~done & ~reset_step)
+            self.lives = lives
+            reward = np.sign(reward)
         if self.ret_rms is not None:
             reward = self.scale_reward(reward, done)
-        return StepResult(np.asarray(obs, dtype=np.float64), reward, terminated, truncated, reset_step, episodes)
+        return StepResult(np.asarray(obs, dtype=self.obs_dtype), reward, terminated, truncated, reset_step, episodes)
 
     def scale_reward(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
         """r / std(discounted return), clipped; the running return restarts at every episode end."""
@@ -190,12 +239,12 @@ class Envs:
         return np.clip(reward / np.sqrt(self.ret_rms.var + 1e-8), -self.REWARD_CLIP, self.REWARD_CLIP)
 
     def update_obs_stats(self, obs: np.ndarray) -> None:
-        """Add a batch of raw observations (B, obs_dim) to the running statistics (while training)."""
+        """Add a batch of raw observations (B, *obs_shape) to the running statistics (while training)."""
         if self.obs_rms is not None and self.training:
             self.obs_rms.update(obs)
 
     def normalize_obs(self, obs: np.ndarray) -> np.ndarray:
-        """(..., obs_dim) raw -> normalised with the current statistics and clipped (or unchanged)."""
+        """(..., *obs_shape) raw -> normalised with the current statistics and clipped (or unchanged)."""
         if self.obs_rms is None:
             return obs
         z = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)

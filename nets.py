@@ -497,21 +497,33 @@ class RMSProp:
         theta <- theta - lr * g / (sqrt(v) + eps)
 
     with ``v`` starting at 0. TensorFlow's RMSProp (used by the original OpenAI baselines A2C) puts eps
-    inside the square root, ``sqrt(v + eps)``, which changes the very first steps. Defaults lr 7e-4,
-    alpha 0.99, eps 1e-5 are the A2C ones of OpenAI baselines and Stable-Baselines3.
+    inside the square root, ``theta <- theta - lr * g / sqrt(v + eps)``, and starts ``v`` at 1, which
+    makes the first steps much smaller; ``tf_like=True`` computes that (as Stable-Baselines3's
+    RMSpropTFLike, which the RL Zoo uses for Atari). Defaults lr 7e-4, alpha 0.99, eps 1e-5 are the A2C
+    ones of OpenAI baselines and Stable-Baselines3.
     """
 
-    def __init__(self, params: dict[str, np.ndarray], lr: float = 7e-4, alpha: float = 0.99, eps: float = 1e-5):
+    def __init__(
+        self,
+        params: dict[str, np.ndarray],
+        lr: float = 7e-4,
+        alpha: float = 0.99,
+        eps: float = 1e-5,
+        tf_like: bool = False,
+    ):
         self.params = params
-        self.lr, self.alpha, self.eps = lr, alpha, eps
-        self.state = {k: np.zeros_like(p) for k, p in params.items()}
+        self.lr, self.alpha, self.eps, self.tf_like = lr, alpha, eps, tf_like
+        self.state = {k: (np.ones_like(p) if tf_like else np.zeros_like(p)) for k, p in params.items()}
 
     def step(self, grads: dict[str, np.ndarray]) -> None:
         for k, p in self.params.items():
             g, v = grads[k], self.state[k]
             v *= self.alpha
             v += (1.0 - self.alpha) * g * g
-            p -= self.lr * g / (np.sqrt(v) + self.eps)
+            if self.tf_like:
+                p -= self.lr * g / np.sqrt(v + self.eps)
+            else:
+                p -= self.lr * g / (np.sqrt(v) + self.eps)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -123,7 +123,7 @@ def cartpole():
 
 def tagged(envs, n, t, tag, first_return=None):
     """One trajectory per thread whose rewards are all ``tag * 100 + thread`` (to recognise it)."""
-    traj = Trajectories.zeros(n, 1, t, envs.obs_dim, envs)
+    traj = Trajectories.zeros(n, 1, t, envs)
     traj.rewards[:] = tag * 100 + np.arange(n)[:, None, None]
     if first_return is not None:
         traj.returns[:, 0, 0] = first_return
@@ -135,7 +135,7 @@ def ids(traj):
 
 
 def test_replay_fifo_eviction(cartpole):
-    buf = ReplayBuffer(4, 3, 2, cartpole.obs_dim, cartpole)
+    buf = ReplayBuffer(4, 3, 2, cartpole)
     for tag in range(7):
         buf.add(tagged(cartpole, 3, 2, tag))
     assert buf.size == 4
@@ -144,7 +144,7 @@ def test_replay_fifo_eviction(cartpole):
 
 
 def test_replay_samples_without_replacement_from_the_own_thread(cartpole):
-    buf = ReplayBuffer(8, 3, 2, cartpole.obs_dim, cartpole)
+    buf = ReplayBuffer(8, 3, 2, cartpole)
     for tag in range(8):
         buf.add(tagged(cartpole, 3, 2, tag))
     rng = np.random.default_rng(1)
@@ -159,7 +159,7 @@ def test_replay_samples_without_replacement_from_the_own_thread(cartpole):
 
 
 def test_replay_gives_all_while_fewer_are_stored(cartpole):
-    buf = ReplayBuffer(10, 3, 2, cartpole.obs_dim, cartpole)
+    buf = ReplayBuffer(10, 3, 2, cartpole)
     for tag in range(3):
         buf.add(tagged(cartpole, 3, 2, tag))
     tags, _ = ids(buf.sample(5, np.random.default_rng(0), True, 1.0))
@@ -177,7 +177,7 @@ def sample_frequencies(buf, temperature, draws=20000):
 
 def test_prioritized_probabilities_match_the_softmax(cartpole):
     g = np.array([1.0, 2.0, 0.0, -1.0, 2.5])
-    buf = ReplayBuffer(5, 3, 2, cartpole.obs_dim, cartpole)
+    buf = ReplayBuffer(5, 3, 2, cartpole)
     for tag, ret in enumerate(g):
         buf.add(tagged(cartpole, 3, 2, tag, first_return=ret))
     p = np.exp((g - g.max()) / 1.5)
@@ -190,7 +190,7 @@ def test_prioritized_probabilities_match_the_softmax(cartpole):
 
 def test_minibatch_always_holds_the_latest_trajectory_first(cartpole):
     config = Config(buffer=3, sample=2)
-    buf = ReplayBuffer(3, 3, 2, cartpole.obs_dim, cartpole)
+    buf = ReplayBuffer(3, 3, 2, cartpole)
     rng = np.random.default_rng(0)
     for tag in range(6):
         latest = tagged(cartpole, 3, 2, tag)
@@ -236,8 +236,8 @@ def test_gaussian_actions_are_clipped_before_stepping_but_stored_unclipped():
     real_step = envs.env.step
     envs.env.step = lambda a: (sent.append(a.copy()), real_step(a))[1]
     rng = np.random.default_rng(0)
-    model = nets.ActorCritic(envs.obs_dim, "continuous", envs.action_dim, rng, log_std_init=3.0)
-    seg = Trajectories.zeros(2, 1, 5, envs.obs_dim, envs)
+    model = nets.ActorCritic(envs.obs_shape[0], "continuous", envs.action_dim, rng, log_std_init=3.0)
+    seg = Trajectories.zeros(2, 1, 5, envs)
     a2cer.collect(envs, model, rng, envs.reset(), seg, 0, Config())
     assert np.abs(seg.actions).max() > 3.0  # exp(3) = 20: samples far outside [-3, 3]
     assert np.abs(np.array(sent)).max() <= 3.0

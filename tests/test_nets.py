@@ -255,6 +255,19 @@ def test_rmsprop_matches_the_formula_over_several_steps():
         np.testing.assert_allclose(opt.state[k], v_ref[k], rtol=1e-12)
 
 
+def test_tf_like_rmsprop_matches_its_formula():
+    rng = np.random.default_rng(1)
+    params = {"a": rng.standard_normal(5)}
+    expected, v_ref = params["a"].copy(), np.ones(5)  # TensorFlow starts the average at 1
+    opt = nets.RMSProp(params, lr=0.01, alpha=0.9, eps=1e-5, tf_like=True)
+    for _ in range(4):
+        g = rng.standard_normal(5)
+        opt.step({"a": g})
+        v_ref = 0.9 * v_ref + 0.1 * g**2
+        expected = expected - 0.01 * g / np.sqrt(v_ref + 1e-5)  # eps inside the square root
+    np.testing.assert_allclose(params["a"], expected, rtol=1e-12)
+
+
 def test_clip_grad_norm():
     rng = np.random.default_rng(0)
     grads = {"a": rng.standard_normal((4, 4)), "b": rng.standard_normal(3)}

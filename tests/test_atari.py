@@ -1,0 +1,83 @@
+"""Atari: the DeepMind preprocessing on a real ALE game, episodic life, reward clipping, image replay."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+import a2cer
+import envs as envs_module
+from envs import Envs, InputError
+
+needs_ale = pytest.mark.skipif(
+    importlib.util.find_spec("ale_py") is None or importlib.util.find_spec("cv2") is None,
+    reason="ale-py or opencv is not installed (pip install -r requirements-atari.txt)",
+)
+
+
+def test_an_atari_id_without_ale_says_what_to_install(monkeypatch):
+    monkeypatch.setattr(envs_module, "ale_py", None)
+    with pytest.raises(InputError, match="requirements-atari.txt"):
+        envs_module.check_env_id("SpaceFooNoFrameskip-v4")
+
+
+@needs_ale
+def test_preprocessing_gives_stacks_of_four_84x84_grayscale_frames():
+    env = Envs("PongNoFrameskip-v4", 2, seed=0)
+    obs = env.reset()
+    assert obs.shape == (2, 4, 84, 84) and obs.dtype == np.uint8
+    prev = env.step(np.zeros(2, dtype=np.int64)).obs
+    nxt = env.step(np.zeros(2, dtype=np.int64)).obs
+    np.testing.assert_array_equal(nxt[:, :3], prev[:, 1:])  # the stack moves on by one frame
+    env.close()
+
+
+@needs_ale
+@pytest.mark.parametrize("training", [True, False])
+def test_a_lost_life_is_terminal_only_for_training_and_the_game_goes_on(training):
+    env = Envs("BreakoutNoFrameskip-v4", 1, seed=0)
+    env.training = training
+    env.reset()
+    start_lives = int(env.lives[0])
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        step = env.step(rng.integers(0, 4, 1))
+        if (training and step.terminated[0]) or (not training and env.env.envs[0].unwrapped.ale.lives() < start_lives):
+            break
+    assert start_lives == 5 and not step.truncated[0] and step.episodes == []  # the game is not over
+    assert step.terminated[0] == training  # terminal for the returns while training, not at evaluation
+    after = env.step(np.array([1]))
+    assert not after.reset_step[0]  # no autoreset: the same game continues
+    env.close()
+
+
+@needs_ale
+def test_training_rewards_are_clipped_but_the_monitor_keeps_the_score():
+    env = Envs("BreakoutNoFrameskip-v4", 2, seed=0)
+    env.reset()
+    real_step = env.env.step
+
+    def step_with_big_rewards(actions):
+        obs, reward, terminated, truncated, info = real_step(actions)
+        return obs, np.array([7.0, -3.0]), np.array([True, False]), truncated, info
+
+    env.env.step = step_with_big_rewards
+    step = env.step(np.zeros(2, dtype=np.int64))
+    np.testing.assert_array_equal(step.reward, [1.0, -1.0])
+    assert step.episodes == [(7.0, 1, 0)]
+    env.close()
+
+
+@needs_ale
+def test_atari_trains_with_image_replay(tmp_path, capsys):
+    config = a2cer.preset_config(
+        "PongNoFrameskip-v4", nenvs=2, nsteps=3, buffer=2, sample=1, total_steps=24, logdir=str(tmp_path / "r")
+    )
+    summary = a2cer.train(config)
+    assert summary["steps"] == 24
+    frames_kib = 2 * 2 * (3 + 1) * 4 * 84 * 84 / 1024  # threads x buffer x (t_max + 1) x stack x 84 x 84 bytes
+    printed = float(capsys.readouterr().out.split("replay storage: ")[1].split(" KiB")[0].replace(",", ""))
+    assert frames_kib <= printed < frames_kib + 1  # uint8 frames are nearly all of it
+    with np.load(summary["model"]) as data:
+        assert data["replay/obs"].dtype == np.uint8 and data["replay/obs"].shape == (2, 2, 4, 4, 84, 84)
+        assert data["param/trunk.0.W"].shape == (32, 4, 8, 8)

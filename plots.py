@@ -210,7 +210,16 @@ def table2_panels(env_dir: str, env: str) -> list[tuple[str, dict[str, list[str]
             panels[1][1].setdefault(f"Sample size {c['sample']}", []).append(d)
         if c["buffer"] == g["buffer"] and c["sample"] == g["sample"]:
             panels[2][1].setdefault("Prioritized" if prioritized else "Non-prioritized", []).append(d)
-    return panels
+    return [(title, dict(sorted(groups.items(), key=legend_order))) for title, groups in panels]
+
+
+def legend_order(item: tuple[str, list[str]]) -> tuple[int, str]:
+    """Baseline first, then sizes in numeric order ("Buffer size 5" before "Buffer size 20")."""
+    name = item[0]
+    if name == "Baseline":
+        return (-1, name)
+    size = name.rsplit(" ", 1)[-1]
+    return (int(size), name) if size.isdigit() else (0, name)
 
 
 def plot_table2(sweep_dir: str, out: str, window: int = 100) -> list[list[str]]:

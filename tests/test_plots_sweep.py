@@ -87,7 +87,7 @@ def test_table2_grid_has_three_panels_per_env(tmp_path):
     out = tmp_path / "t2.png"
     labels = plots.plot_table2(str(tmp_path / "sweep"), str(out))
     assert labels == [
-        ["Baseline", "Buffer size 20", "Buffer size 5"],
+        ["Baseline", "Buffer size 5", "Buffer size 20"],
         ["Baseline", "Sample size 5", "Sample size 10"],
         ["Baseline", "Non-prioritized", "Prioritized"],
     ]

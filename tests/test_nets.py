@@ -65,6 +65,16 @@ def test_mlp_gradients(seed, act):
     check_layer(net, rng.standard_normal((b, n_in)), rng, f"MLP {sizes}")
 
 
+def check_loss_gradients(model, obs, actions, returns, adv, weights, what):
+    """Every parameter gradient of the weighted A2C loss against finite differences (tolerance LOSS_TOL)."""
+    kw = dict(advantages=adv, weights=weights, vf_coef=0.7, ent_coef=0.05)
+    nets.a2c_loss(model, obs, actions, returns, **kw)
+    analytic = {k: g.copy() for k, g in model.grads.items()}
+    for k, p in model.params.items():
+        numeric = numeric_grad(lambda: nets.a2c_loss(model, obs, actions, returns, **kw).loss, p)
+        assert_close(analytic[k], numeric, LOSS_TOL, f"{what} loss d{k}")
+
+
 def naive_conv(x, w, b, stride):
     """The definition, loop by loop: out[n, f, i, j] = b[f] + sum_{c,p,q} x[n, c, i s + p, j s + q] w[f, c, p, q]."""
     n, _, h, wd = x.shape
@@ -124,12 +134,7 @@ def test_cnn_actor_critic_loss_gradients(arch):
         rng.standard_normal(4),
         rng.uniform(0.2, 2, 4),
     )
-    kw = dict(advantages=adv, weights=weights, vf_coef=0.7, ent_coef=0.05)
-    nets.a2c_loss(model, obs, actions, returns, **kw)
-    analytic = {k: g.copy() for k, g in model.grads.items()}
-    for k, p in model.params.items():
-        numeric = numeric_grad(lambda: nets.a2c_loss(model, obs, actions, returns, **kw).loss, p)
-        assert_close(analytic[k], numeric, LOSS_TOL, f"CNN {arch} loss d{k}")
+    check_loss_gradients(model, obs, actions, returns, adv, weights, f"CNN {arch}")
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -213,12 +218,7 @@ def test_a2c_loss_gradients(seed, arch, kind, activation):
     for p in model.params.values():  # larger heads than the 0.01 init, so every term matters
         p += 0.3 * rng.standard_normal(p.shape)
     obs, actions, returns, adv, weights = make_batch(rng, kind, obs_dim, action_dim, b)
-    kw = dict(advantages=adv, weights=weights, vf_coef=0.7, ent_coef=0.05)
-    nets.a2c_loss(model, obs, actions, returns, **kw)
-    analytic = {k: g.copy() for k, g in model.grads.items()}
-    for k, p in model.params.items():
-        numeric = numeric_grad(lambda: nets.a2c_loss(model, obs, actions, returns, **kw).loss, p)
-        assert_close(analytic[k], numeric, LOSS_TOL, f"{arch}/{kind}/{activation} loss d{k}")
+    check_loss_gradients(model, obs, actions, returns, adv, weights, f"{arch}/{kind}/{activation}")
 
 
 def test_a2c_loss_parts_and_default_advantage():

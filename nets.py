@@ -92,38 +92,55 @@ ACTIVATIONS = {"tanh": Tanh, "relu": ReLU}
 class Conv2d:
     """2-D convolution (cross-correlation), no padding. x: (B, C, H, W) -> out: (B, F, H', W').
 
-    H' = (H - k) // stride + 1 (likewise W'); W: (F, C, k, k), b: (F,). Forward is im2col: a strided
-    window view of x (``sliding_window_view``, no copy) contracted with W. Backward contracts dout with
-    the same windows for dW, and for dx adds dout x W back onto every input position a window covered
-    (col2im, one strided slice per kernel offset). Orthogonal init on the (C k k, F) matrix, as baselines.
+    H' = (H - k) // stride + 1 (likewise W'); W: (F, C, k, k), b: (F,). Forward is im2col: the strided
+    windows of x (``sliding_window_view``) copied once into a (B H' W', C k k) matrix and multiplied by W
+    as a (C k k, F) matrix. Backward reuses that matrix for dW, and for dx adds dout x W back onto every
+    input position a window covered (col2im, one strided slice per kernel offset); ``input_grad=False``
+    skips dx (the first layer, whose input is the observation). Orthogonal init on the (C k k, F)
+    matrix, as in baselines.
     """
 
     def __init__(
-        self, c_in: int, c_out: int, k: int, stride: int, gain: float, rng: np.random.Generator, dtype=np.float64
+        self,
+        c_in: int,
+        c_out: int,
+        k: int,
+        stride: int,
+        gain: float,
+        rng: np.random.Generator,
+        dtype=np.float64,
+        input_grad: bool = True,
     ):
-        self.k, self.stride = k, stride
+        self.k, self.stride, self.input_grad = k, stride, input_grad
         w = orthogonal((c_in * k * k, c_out), gain, rng).T.reshape(c_out, c_in, k, k)
         self.params = {"W": w.astype(dtype), "b": np.zeros(c_out, dtype=dtype)}
         self.grads = {name: np.zeros_like(v) for name, v in self.params.items()}
 
     def forward(self, x: np.ndarray) -> np.ndarray:
-        s = self.stride
-        self.x_shape = x.shape
-        self.windows = sliding_window_view(x, (self.k, self.k), axis=(2, 3))[:, :, ::s, ::s]  # (B, C, H', W', k, k)
-        out = np.tensordot(self.windows, self.params["W"], axes=([1, 4, 5], [1, 2, 3]))  # (B, H', W', F)
-        return out.transpose(0, 3, 1, 2) + self.params["b"][:, None, None]
-
-    def backward(self, dout: np.ndarray) -> np.ndarray:
         k, s = self.k, self.stride
-        self.grads["W"][...] = np.tensordot(dout, self.windows, axes=([0, 2, 3], [0, 2, 3]))  # (F, C, k, k)
-        np.sum(dout, axis=(0, 2, 3), out=self.grads["b"])
-        d_windows = np.tensordot(dout, self.params["W"], axes=([1], [0]))  # (B, H', W', C, k, k)
-        d_windows = d_windows.transpose(0, 3, 1, 2, 4, 5)  # (B, C, H', W', k, k)
+        windows = sliding_window_view(x, (k, k), axis=(2, 3))[:, :, ::s, ::s]  # (B, C, H', W', k, k), a view
+        self.x_shape, self.out_hw = x.shape, windows.shape[2:4]
+        self.cols = windows.transpose(0, 2, 3, 1, 4, 5).reshape(-1, x.shape[1] * k * k)  # (B H' W', C k k) copy
+        out = self.cols @ self.params["W"].reshape(len(self.params["b"]), -1).T + self.params["b"]  # (B H' W', F)
+        return out.reshape(x.shape[0], *self.out_hw, -1).transpose(0, 3, 1, 2)  # (B, F, H', W')
+
+    def backward(self, dout: np.ndarray) -> np.ndarray | None:
+        k, s = self.k, self.stride
+        n_filters = dout.shape[1]
+        d_out = dout.transpose(0, 2, 3, 1).reshape(-1, n_filters)  # (B H' W', F)
+        np.matmul(d_out.T, self.cols, out=self.grads["W"].reshape(n_filters, -1))  # (F, C k k)
+        np.sum(d_out, axis=0, out=self.grads["b"])
+        if not self.input_grad:
+            return None
+        b, c = self.x_shape[:2]
+        h_out, w_out = self.out_hw
+        d_cols = (d_out @ self.params["W"].reshape(n_filters, -1)).reshape(b, h_out, w_out, c, k, k)
         dx = np.zeros(self.x_shape, dtype=dout.dtype)
-        h_out, w_out = dout.shape[2:]
         for i in range(k):  # col2im: window offset (i, j) of output (h, w) is input (h s + i, w s + j)
             for j in range(k):
-                dx[:, :, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_windows[..., i, j]
+                dx[:, :, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_cols[
+                    :, :, :, :, i, j
+                ].transpose(0, 3, 1, 2)
         return dx
 
 
@@ -202,7 +219,8 @@ def cnn(
     """
     (c, h, w), layers = obs_shape, []
     for filters, k, stride in conv:
-        layers += [Conv2d(c, filters, k, stride, np.sqrt(2.0), rng, dtype), ReLU()]
+        first = not layers  # no gradient is needed for the observations
+        layers += [Conv2d(c, filters, k, stride, np.sqrt(2.0), rng, dtype, input_grad=not first), ReLU()]
         c, h, w = filters, (h - k) // stride + 1, (w - k) // stride + 1
         if min(h, w) < 1:
             raise ValueError(f"observations of shape {obs_shape} are too small for the conv layers {conv}")

@@ -18,8 +18,8 @@ def random_shape(rng):
     return int(rng.integers(1, 7)), int(rng.integers(1, 9)), int(rng.integers(1, 9))
 
 
-def check_layer(layer, x, rng, what):
-    """Check dx and every parameter gradient of ``layer`` on the scalar ``sum(out * G)``."""
+def check_layer(layer, x, rng, what, input_grad=True):
+    """Check dx (unless the layer skips it) and every parameter gradient on the scalar ``sum(out * G)``."""
     out = layer.forward(x)
     g_out = rng.standard_normal(out.shape)
     dx = layer.backward(g_out)
@@ -27,7 +27,10 @@ def check_layer(layer, x, rng, what):
     def f():
         return float(np.sum(layer.forward(x) * g_out))
 
-    assert_close(dx, numeric_grad(f, x), LAYER_TOL, f"{what} dx")
+    if input_grad:
+        assert_close(dx, numeric_grad(f, x), LAYER_TOL, f"{what} dx")
+    else:
+        assert dx is None
     for k, p in layer.params.items():
         layer.forward(x)
         layer.backward(g_out)
@@ -108,7 +111,7 @@ def test_flatten_and_cnn_gradients():
     for k, p in net.params.items():
         if k.endswith(".b"):
             p += rng.standard_normal(p.shape)  # keep pre-activations off ReLU's kink
-    check_layer(net, rng.uniform(0, 1, (2, 2, 11, 9)), rng, "CNN")
+    check_layer(net, rng.uniform(0, 1, (2, 2, 11, 9)), rng, "CNN", input_grad=False)  # observations need no dx
 
 
 def test_nature_cnn_shapes():

@@ -687,6 +687,90 @@ def prepare_logdir(config: Config) -> None:
         os.remove(p)
 
 
+@dataclass
+class Run:
+    """What Algorithm 1's loop carries from one update to the next (made by ``start_run``)."""
+
+    config: Config
+    rng: np.random.Generator  # the one generator: network init, actions, replay sampling
+    envs: Envs
+    model: nets.ActorCritic
+    opt: nets.RMSProp
+    seg: Trajectories  # (N, 1, T, ...) the latest trajectory of every thread
+    replay: ReplayBuffer | None  # None for the A2C baseline (--buffer 0)
+    n_updates: int
+    obs: np.ndarray | None = None  # (N, *obs_shape) raw observations the threads act on next
+    step: int = 0  # env steps so far, over all threads
+    update: int = 0
+    seconds: dict[str, float] = dataclasses.field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
+
+
+PHASES = ("acting", "env stepping", "replay sampling", "learning")  # where update_once spends its time
+
+
+def start_run(config: Config) -> Run:
+    """The envs, network, optimizer and replay buffer for a resolved ``config``; restored from its
+    --load or --resume checkpoint (a resumed run goes on with the stored RNG, counters and replay lists).
+    """
+    rng = np.random.default_rng(config.seed)
+    envs, model = build(config, rng)
+    n, t = config.nenvs, config.nsteps
+    replay = ReplayBuffer(config.buffer, n, t, envs) if config.buffer > 0 else None
+    run = Run(
+        config,
+        rng,
+        envs,
+        model,
+        make_optimizer(model, config),
+        Trajectories.zeros(n, 1, t, envs),
+        replay,
+        n_updates=math.ceil(config.total_steps / (n * t)),
+    )
+    if config.load or config.resume:
+        extra = load_into(config.save if config.resume else config.load, model, run.opt, envs)
+        if config.resume:  # go on exactly where the checkpoint stopped, but for the env states
+            rng.bit_generator.state = json.loads(str(extra["rng"]))
+            run.step, run.update = (int(x) for x in extra["counters"])
+            if replay is not None:
+                replay.load_state_dict(extra)
+    envs.seed = config.seed + run.update  # a resumed run starts fresh episodes, not the first ones again
+    run.obs = envs.reset()
+    return run
+
+
+def update_once(run: Run) -> tuple[list[tuple[float, int, int, int]], dict]:
+    """One pass of Algorithm 1's outer loop over all threads; adds its time per phase to ``run.seconds``.
+
+    -> (the episodes that ended, as ``collect`` gives them; the loss statistics of ``learn``).
+    """
+    config, clock = run.config, run.seconds
+    run.update += 1
+    # Algorithm 1: "Reset gradient" / "Synchronize thread-specific parameters" - the threads share one
+    # network, and learn() computes the gradients afresh, so there is nothing to reset or copy.
+    t0, env_before = time.perf_counter(), run.envs.step_seconds
+    run.obs, episodes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)
+    run.step += config.nenvs * config.nsteps
+    t1 = time.perf_counter()
+    batch = minibatch(run.seg, run.replay, run.rng, config)
+    t2 = time.perf_counter()
+    run.opt.lr = learning_rate(config, run.update, run.n_updates)
+    stats = learn(run.model, run.opt, run.envs, batch, config)  # "Replay the mini-batch and update the network"
+    run.envs.update_obs_stats(run.seg.obs[:, 0, :-1].reshape(-1, *run.envs.obs_shape))  # (N * T, *obs_shape)
+    t3 = time.perf_counter()
+    env_seconds = run.envs.step_seconds - env_before
+    clock["acting"] += t1 - t0 - env_seconds
+    clock["env stepping"] += env_seconds
+    clock["replay sampling"] += t2 - t1
+    clock["learning"] += t3 - t2
+    return episodes, stats
+
+
+def save_run(run: Run) -> None:
+    """Checkpoint the run to ``config.save`` (atomic; refused while any parameter is non-finite)."""
+    extra = checkpoint_extra(run.config, run.envs, run.replay, run.rng, run.step, run.update)
+    nets.save_checkpoint(run.config.save, run.model, run.opt, extra)
+
+
 def train(config: Config) -> dict:
     """Run Algorithm 1 for ``config.total_steps`` steps; write the run outputs; return a summary dict.
 
@@ -696,90 +780,72 @@ def train(config: Config) -> dict:
     config = resolve(config)
     validate(config)
     prepare_logdir(config)
-    rng = np.random.default_rng(config.seed)  # the one generator: network init, actions, replay sampling
-    envs, model = build(config, rng)
-    opt = make_optimizer(model, config)
-    n, t = config.nenvs, config.nsteps
-    seg = Trajectories.zeros(n, 1, t, envs)
-    replay = ReplayBuffer(config.buffer, n, t, envs) if config.buffer > 0 else None
-    step = update = 0
-    if config.load or config.resume:
-        extra = load_into(config.save if config.resume else config.load, model, opt, envs)
-        if config.resume:  # go on exactly where the checkpoint stopped, but for the env states
-            rng.bit_generator.state = json.loads(str(extra["rng"]))
-            step, update = (int(x) for x in extra["counters"])
-            if replay is not None:
-                replay.load_state_dict(extra)
+    run = start_run(config)
     preset = PRESETS.get(config.env, {})
-    log = RunLog(config, preset, resume_step=step if config.resume else None)
-    progress = ProgressLine(config.total_steps, config.quiet, step)
+    log = RunLog(config, preset, resume_step=run.step if config.resume else None)
+    progress = ProgressLine(config.total_steps, config.quiet, run.step)
     if not config.quiet:
-        print(f"A2CER on {config.env}: {n} threads x {t} steps, buffer {config.buffer}, sample {config.sample}")
+        print(
+            f"A2CER on {config.env}: {config.nenvs} threads x {config.nsteps} steps, "
+            f"buffer {config.buffer}, sample {config.sample}"
+        )
         if preset:
             print(f"preset for {config.env}: {preset} (explicit flags override it)")
-        if replay is not None:
-            print(f"replay storage: {replay.data.nbytes / 2**10:,.0f} KiB, preallocated (stays flat)")
+        if run.replay is not None:
+            print(f"replay storage: {run.replay.data.nbytes / 2**10:,.0f} KiB, preallocated (stays flat)")
         if config.resume:
-            print(f"resuming {config.logdir} at step {step:,} (episodes in flight restart)")
+            print(f"resuming {config.logdir} at step {run.step:,} (episodes in flight restart)")
     recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C: mean of the last 100 episodes
-    n_updates = math.ceil(config.total_steps / (n * t))
     stop: dict = {"signal": None}
 
     def on_signal(signum, frame):
         stop["signal"] = signal.Signals(signum).name
 
     old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    envs.seed = config.seed + update  # a resumed run starts fresh episodes, not the first ones again
-    obs = envs.reset()
-    stats: dict = {}
     try:
-        while update < n_updates and stop["signal"] is None:
-            update += 1
-            # Algorithm 1: "Reset gradient" / "Synchronize thread-specific parameters" - the threads share
-            # one network, and learn() computes the gradients afresh, so there is nothing to reset or copy.
-            obs, episodes = collect(envs, model, rng, obs, seg, step, config)
-            step += n * t
-            log.episodes(episodes)
-            recent.extend(e[0] for e in episodes)
-            batch = minibatch(seg, replay, rng, config)
-            opt.lr = learning_rate(config, update, n_updates)
+        while run.update < run.n_updates and stop["signal"] is None:
             try:
-                stats = learn(model, opt, envs, batch, config)  # "Replay the mini-batch and update the network"
+                episodes, stats = update_once(run)
             except FloatingPointError as e:
                 kept = f"the last good checkpoint is {config.save}" if os.path.exists(config.save) else "none saved"
-                raise FloatingPointError(f"training diverged at update {update} (step {step:,}): {e}; {kept}") from None
-            envs.update_obs_stats(seg.obs[:, 0, :-1].reshape(-1, *envs.obs_shape))
-            if update % config.log_interval == 0 or update == n_updates:
-                log.row(progress_row(step, update, progress, recent, stats))
-            if update % config.save_interval == 0:
-                nets.save_checkpoint(config.save, model, opt, checkpoint_extra(config, envs, replay, rng, step, update))
-            progress.show(step, recent, force=update == n_updates)
-        nets.save_checkpoint(config.save, model, opt, checkpoint_extra(config, envs, replay, rng, step, update))
+                raise FloatingPointError(
+                    f"training diverged at update {run.update} (step {run.step:,}): {e}; {kept}"
+                ) from None
+            log.episodes(episodes)
+            recent.extend(e[0] for e in episodes)
+            last = run.update == run.n_updates
+            if run.update % config.log_interval == 0 or last:
+                log.row(progress_row(run.step, run.update, progress, recent, stats))
+            if run.update % config.save_interval == 0:
+                save_run(run)
+            progress.show(run.step, recent, force=last)
+        save_run(run)
     finally:
         for s, h in old_handlers.items():
             signal.signal(s, h)
         log.close()
-        envs.close()
+        run.envs.close()
         progress.done()
     summary = {
         "env": config.env,
         "logdir": config.logdir,
         "model": config.save,
-        "steps": step,
-        "updates": update,
+        "steps": run.step,
+        "updates": run.update,
         "episodes": sum(1 for _ in open(os.path.join(config.logdir, "monitor.csv"))) - 2,
         "return_mean_100": float(np.mean(recent)) if recent else None,
         "seconds": time.time() - progress.t0,
+        "seconds_by_phase": {k: round(v, 3) for k, v in run.seconds.items()},
         "interrupted": stop["signal"] is not None,
         "signal": stop["signal"],
     }
     write_atomic(os.path.join(config.logdir, "summary.json"), json.dumps(summary, indent=2) + "\n")
     if not config.quiet:
         if stop["signal"]:
-            print(f"stopped by {stop['signal']} at step {step:,}: checkpoint {config.save}, logs flushed")
+            print(f"stopped by {stop['signal']} at step {run.step:,}: checkpoint {config.save}, logs flushed")
             print(f"continue with: python a2cer.py --resume {config.logdir}")
         else:
-            print(f"done: {step:,} steps, mean return of the last 100 episodes {summary['return_mean_100']}")
+            print(f"done: {run.step:,} steps, mean return of the last 100 episodes {summary['return_mean_100']}")
             print(f"outputs in {config.logdir}")
     return summary
 

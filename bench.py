@@ -8,8 +8,9 @@ random actions; (2) training steps/s of A2C (``--buffer 0``); (3) training steps
 (``--buffer 10 --sample 5``); (4) each training figure as a ratio of (1); (5) where the training time
 goes; (6) peak memory, and the memory growth between the middle and the end of a longer replay run.
 The three speeds are measured in turn within each repeat (so a noisy neighbour hits all of them
-alike) and each figure is the median over the repeats, after a warm-up. Training runs the hot path of
-``a2cer.train`` (``collect``, ``minibatch``, ``learn``) without its file output.
+alike) and each figure is the median over the repeats, after a warm-up. Training is
+``a2cer.train``'s own loop body, ``a2cer.update_once``, without the file output; the time per phase
+is the one it records in every run's summary.json.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ import json
 import resource
 import sys
 import time
-from collections import defaultdict
 
 import numpy as np
 
@@ -41,58 +41,17 @@ def random_actions(envs: Envs, rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(envs.action_low, envs.action_high, (envs.num_envs, envs.action_dim))
 
 
-def timed(fn, totals: dict, key: str):
-    """``fn`` wrapped so that the seconds spent in it add up in ``totals[key]``."""
-
-    def wrapper(*args, **kwargs):
-        t = time.perf_counter()
-        out = fn(*args, **kwargs)
-        totals[key] += time.perf_counter() - t
-        return out
-
-    return wrapper
+def train_steps_per_second(run: a2cer.Run, seconds: float) -> float:
+    """Run whole updates of ``a2cer.update_once`` for about ``seconds``; -> env steps per second of training."""
+    start, t0 = run.step, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a2cer.update_once(run)
+    return (run.step - start) / (time.perf_counter() - t0)
 
 
-class Trainer:
-    """The pieces ``a2cer.train`` builds, stepped one update at a time, with time per phase."""
-
-    def __init__(self, config: a2cer.Config):
-        self.config = a2cer.resolve(config)
-        self.rng = np.random.default_rng(config.seed)
-        self.envs, self.model = a2cer.build(self.config, self.rng)
-        self.opt = a2cer.make_optimizer(self.model, self.config)
-        n, t = config.nenvs, config.nsteps
-        self.seg = a2cer.Trajectories.zeros(n, 1, t, self.envs)
-        self.replay = a2cer.ReplayBuffer(config.buffer, n, t, self.envs) if config.buffer else None
-        self.times: dict[str, float] = defaultdict(float)
-        self.envs.step = timed(self.envs.step, self.times, "env stepping")
-        self.opt.step = timed(self.opt.step, self.times, "optimizer")
-        self.obs = self.envs.reset()
-        self.steps = 0
-
-    def run(self, updates: int) -> None:
-        c, times = self.config, self.times
-        for _ in range(updates):
-            t0 = time.perf_counter()
-            env_before, opt_before = times["env stepping"], times["optimizer"]
-            self.obs, _ = a2cer.collect(self.envs, self.model, self.rng, self.obs, self.seg, self.steps, c)
-            t1 = time.perf_counter()
-            batch = a2cer.minibatch(self.seg, self.replay, self.rng, c)
-            t2 = time.perf_counter()
-            a2cer.learn(self.model, self.opt, self.envs, batch, c)
-            self.envs.update_obs_stats(self.seg.obs[:, 0, :-1].reshape(-1, *self.envs.obs_shape))
-            t3 = time.perf_counter()
-            times["acting (forward + sampling)"] += (t1 - t0) - (times["env stepping"] - env_before)
-            times["replay sampling"] += t2 - t1
-            times["update forward/backward"] += (t3 - t2) - (times["optimizer"] - opt_before)
-            self.steps += c.nenvs * c.nsteps
-
-    def steps_per_second(self, seconds: float) -> float:
-        """Run whole updates for about ``seconds``; -> env steps per second of training."""
-        start, t0 = self.steps, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            self.run(1)
-        return (self.steps - start) / (time.perf_counter() - t0)
+def run_updates(run: a2cer.Run, updates: int) -> None:
+    for _ in range(updates):
+        a2cer.update_once(run)
 
 
 def raw_steps_per_second(envs: Envs, rng: np.random.Generator, seconds: float) -> float:
@@ -105,24 +64,24 @@ def raw_steps_per_second(envs: Envs, rng: np.random.Generator, seconds: float) -
 
 def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float) -> dict:
     base = dict(nenvs=nenvs, nsteps=nsteps, seed=0, quiet=True, logdir="/tmp/a2cer-bench")
-    a2c = Trainer(a2cer.preset_config(env_id, **base))
-    replay = Trainer(a2cer.preset_config(env_id, buffer=10, sample=5, **base))
+    a2c = a2cer.start_run(a2cer.resolve(a2cer.preset_config(env_id, **base)))
+    replay = a2cer.start_run(a2cer.resolve(a2cer.preset_config(env_id, buffer=10, sample=5, **base)))
     raw_envs, rng = Envs(env_id, nenvs, seed=0), np.random.default_rng(0)
     raw_envs.reset()
-    a2c.run(20)  # warm-up; the replay trainer also fills its lists
-    replay.run(20)
+    run_updates(a2c, 20)  # warm-up; the replay run also fills its lists
+    run_updates(replay, 20)
     raw_steps_per_second(raw_envs, rng, seconds / 4)
-    for t in (a2c, replay):
-        t.times.clear()
+    for run in (a2c, replay):
+        run.seconds = dict.fromkeys(a2cer.PHASES, 0.0)
     raw, a2c_sps, replay_sps = [], [], []
     for _ in range(repeats):
         raw.append(raw_steps_per_second(raw_envs, rng, seconds))
-        a2c_sps.append(a2c.steps_per_second(seconds))
-        replay_sps.append(replay.steps_per_second(seconds))
+        a2c_sps.append(train_steps_per_second(a2c, seconds))
+        replay_sps.append(train_steps_per_second(replay, seconds))
     # Memory: the replay lists are full after 10 updates; RSS must stay flat from the middle to the end.
-    replay.run(max(20, int(replay_sps[-1] * seconds / (nenvs * nsteps))))
+    run_updates(replay, max(20, int(replay_sps[-1] * seconds / (nenvs * nsteps))))
     middle = rss_mb()
-    replay.run(max(20, int(replay_sps[-1] * seconds / (nenvs * nsteps))))
+    run_updates(replay, max(20, int(replay_sps[-1] * seconds / (nenvs * nsteps))))
     end = rss_mb()
     result = {
         "env": env_id,
@@ -137,9 +96,8 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     result["rss_growth_mb"] = end - middle
     result["replay_storage_mb"] = replay.replay.data.nbytes / 2**20
-    for name, trainer in (("a2c", a2c), ("replay", replay)):
-        total = sum(trainer.times.values())
-        result[f"{name}_breakdown"] = {k: v / total for k, v in sorted(trainer.times.items())}
+    for name, run in (("a2c", a2c), ("replay", replay)):
+        result[f"{name}_breakdown"] = {k: v / sum(run.seconds.values()) for k, v in run.seconds.items()}
     for envs in (raw_envs, a2c.envs, replay.envs):
         envs.close()
     return result

@@ -27,6 +27,7 @@ Example:
 from __future__ import annotations
 
 import difflib
+import time
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -189,6 +190,7 @@ class Envs:
         self.episode_return = np.zeros(num_envs)
         self.episode_length = np.zeros(num_envs, dtype=np.int64)
         self.prev_done = np.zeros(num_envs, dtype=bool)
+        self.step_seconds = 0.0  # wall time spent inside the Gymnasium vector env's step
 
     def reset(self) -> np.ndarray:
         """Start every member's first episode. -> (N, *obs_shape) raw observations."""
@@ -204,7 +206,9 @@ class Envs:
         """Step every member once. actions: (N,) ints or (N, action_dim) unclipped Gaussian samples."""
         if self.action_kind == "continuous":
             actions = np.clip(actions, self.action_low, self.action_high)
+        t0 = time.perf_counter()
         obs, reward, terminated, truncated, info = self.env.step(actions)
+        self.step_seconds += time.perf_counter() - t0
         reward = np.asarray(reward, dtype=np.float64)
         terminated, truncated = np.asarray(terminated, dtype=bool), np.asarray(truncated, dtype=bool)
         reset_step = self.prev_done.copy()

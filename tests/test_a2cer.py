@@ -314,6 +314,10 @@ def test_cli_run_writes_the_four_outputs_and_eval_reads_them(tmp_path):
     config = json.loads((logdir / "config.json").read_text())
     assert config["config"]["buffer"] == 2 and config["config"]["nenvs"] == 8 and config["preset"]["nenvs"] == 8
     assert {"numpy", "gymnasium", "git_commit"} <= config.keys()
+    summary = json.loads((logdir / "summary.json").read_text())
+    phases = summary["seconds_by_phase"]
+    assert list(phases) == list(a2cer.PHASES) and all(v > 0 for v in phases.values())
+    assert sum(phases.values()) <= summary["seconds"]
     ev = subprocess.run(
         [sys.executable, os.path.join(ROOT, "a2cer.py"), "--load", str(logdir / "model.npz"), "--eval", "3"],
         capture_output=True,
@@ -439,8 +443,8 @@ def test_bench_json_keys():
     assert result["env"] == "CartPole-v1" and result["nenvs"] == 16 and result["nsteps"] == 5
     assert result["a2c_ratio"] == pytest.approx(result["a2c_sps"] / result["raw_sps"])
     parts = result["replay_breakdown"]
-    assert {"acting (forward + sampling)", "env stepping", "update forward/backward", "optimizer"} <= parts.keys()
-    assert {"replay sampling"} <= parts.keys() and sum(parts.values()) == pytest.approx(1.0)
+    assert set(parts) == set(a2cer.PHASES) and sum(parts.values()) == pytest.approx(1.0)
+    assert parts["replay sampling"] > 0 and result["a2c_breakdown"]["env stepping"] > 0
 
 
 def test_eval_records_an_animated_gif(tmp_path):

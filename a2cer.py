@@ -534,8 +534,14 @@ def collect(
     """
     nsteps = seg.rewards.shape[2]
     episodes = []
+    values = np.zeros((envs.num_envs, nsteps + 1))  # (N, T + 1): V(s_0) ... V(s_T)
+    shared = model.arch == "shared"
     for t in range(nsteps):
-        dist = model.dist(model.policy(envs.normalize_obs(obs)))  # acting needs only the policy head
+        if shared:  # one pass of the shared trunk gives both heads (the Atari CNN: no second pass later)
+            head, values[:, t] = model.forward(envs.normalize_obs(obs))
+        else:  # the policy trunk alone; the value trunk runs once below, batched over all steps (faster)
+            head = model.policy(envs.normalize_obs(obs))
+        dist = model.dist(head)
         actions = dist.sample(rng)
         seg.obs[:, 0, t], seg.actions[:, 0, t], seg.logp[:, 0, t] = obs, actions, dist.log_prob(actions)
         result = envs.step(actions)  # "Receive reward r_t and new state s_{t+1}"
@@ -544,8 +550,12 @@ def collect(
         episodes += [(*e, step_count + (t + 1) * envs.num_envs) for e in result.episodes]
         obs = result.obs
     seg.obs[:, 0, nsteps] = obs
-    # V(s_0..s_t) in one batch: R <- V(s_t) at the end, and V(final obs) where a time limit cut an episode.
-    values = model.value(envs.normalize_obs(seg.obs[:, 0]).reshape(-1, *envs.obs_shape)).reshape(-1, nsteps + 1)
+    # R <- V(s_t) at the end, and V(final obs) where a time limit cut an episode (a row of seg.obs).
+    if shared:
+        values[:, nsteps] = model.value(envs.normalize_obs(obs))
+    else:
+        all_obs = envs.normalize_obs(seg.obs[:, 0]).reshape(-1, *envs.obs_shape)  # (N (T + 1), *obs_shape)
+        values = model.value(all_obs).reshape(-1, nsteps + 1)
     seg.returns[:, 0] = nstep_returns(
         seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], config.gamma, config.gae_lambda
     )

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
+from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation, TransformObservation
 
 try:  # Atari is an optional extra (requirements-atari.txt)
     import ale_py
@@ -75,14 +75,17 @@ def atari_wrappers(env_id: str) -> tuple[dict, list]:
     """(make kwargs, wrappers) of the DeepMind preprocessing for an Atari id, nothing for other ids.
 
     No-op starts (up to 30), frame skip 4 with max-pooling of the last two frames, 84x84 grayscale,
-    a stack of the last 4 frames: (4, 84, 84) uint8. The emulator's own frame skip is turned off so
-    that the wrapper's applies. Episodic life and reward clipping are done by ``Envs`` (training only).
+    a stack of the last 4 frames, channels last as in OpenAI baselines: (84, 84, 4) uint8 (the layout
+    ``nets.Conv2d`` is fast with). The emulator's own frame skip is turned off so that the wrapper's
+    applies. Episodic life and reward clipping are done by ``Envs`` (training only).
     """
     if not is_atari(env_id):
         return {}, []
+    stacked = spaces.Box(0, 255, (84, 84, 4), np.uint8)
     wrappers = [
         lambda env: AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84),
-        lambda env: FrameStackObservation(env, 4),
+        lambda env: FrameStackObservation(env, 4),  # (4, 84, 84)
+        lambda env: TransformObservation(env, lambda obs: np.moveaxis(obs, 0, -1), stacked),  # a view
     ]
     return {"frameskip": 1}, wrappers
 

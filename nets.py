@@ -90,14 +90,15 @@ ACTIVATIONS = {"tanh": Tanh, "relu": ReLU}
 
 
 class Conv2d:
-    """2-D convolution (cross-correlation), no padding. x: (B, C, H, W) -> out: (B, F, H', W').
+    """2-D convolution (cross-correlation), no padding, channels last. x: (B, H, W, C) -> out: (B, H', W', F).
 
-    H' = (H - k) // stride + 1 (likewise W'); W: (F, C, k, k), b: (F,). Forward is im2col: the strided
-    windows of x (``sliding_window_view``) copied once into a (B H' W', C k k) matrix and multiplied by W
-    as a (C k k, F) matrix. Backward reuses that matrix for dW, and for dx adds dout x W back onto every
-    input position a window covered (col2im, one strided slice per kernel offset); ``input_grad=False``
-    skips dx (the first layer, whose input is the observation). Orthogonal init on the (C k k, F)
-    matrix, as in baselines.
+    H' = (H - k) // stride + 1 (likewise W'); W: (k, k, C, F) (TensorFlow's layout, as in OpenAI
+    baselines), b: (F,). Forward is im2col: the strided windows of x (``sliding_window_view``) copied
+    once into a (B H' W', k k C) matrix and multiplied by W as a (k k C, F) matrix. Channels last keeps
+    that copy fast (runs of k C contiguous numbers) and the output needs no transpose. Backward reuses
+    the matrix for dW, and for dx adds dout W^T back onto every input position a window covered
+    (col2im, one strided slice per kernel offset); ``input_grad=False`` skips dx (the first layer,
+    whose input is the observation). Orthogonal init on the (k k C, F) matrix, as in baselines.
     """
 
     def __init__(
@@ -112,35 +113,32 @@ class Conv2d:
         input_grad: bool = True,
     ):
         self.k, self.stride, self.input_grad = k, stride, input_grad
-        w = orthogonal((c_in * k * k, c_out), gain, rng).T.reshape(c_out, c_in, k, k)
+        w = orthogonal((k * k * c_in, c_out), gain, rng).reshape(k, k, c_in, c_out)
         self.params = {"W": w.astype(dtype), "b": np.zeros(c_out, dtype=dtype)}
         self.grads = {name: np.zeros_like(v) for name, v in self.params.items()}
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         k, s = self.k, self.stride
-        windows = sliding_window_view(x, (k, k), axis=(2, 3))[:, :, ::s, ::s]  # (B, C, H', W', k, k), a view
-        self.x_shape, self.out_hw = x.shape, windows.shape[2:4]
-        self.cols = windows.transpose(0, 2, 3, 1, 4, 5).reshape(-1, x.shape[1] * k * k)  # (B H' W', C k k) copy
-        out = self.cols @ self.params["W"].reshape(len(self.params["b"]), -1).T + self.params["b"]  # (B H' W', F)
-        return out.reshape(x.shape[0], *self.out_hw, -1).transpose(0, 3, 1, 2)  # (B, F, H', W')
+        windows = sliding_window_view(x, (k, k), axis=(1, 2))[:, ::s, ::s]  # (B, H', W', C, k, k), a view
+        self.x_shape, self.out_hw = x.shape, windows.shape[1:3]
+        self.cols = windows.transpose(0, 1, 2, 4, 5, 3).reshape(-1, k * k * x.shape[3])  # (B H' W', k k C) copy
+        out = self.cols @ self.params["W"].reshape(self.cols.shape[1], -1) + self.params["b"]  # (B H' W', F)
+        return out.reshape(x.shape[0], *self.out_hw, -1)
 
     def backward(self, dout: np.ndarray) -> np.ndarray | None:
         k, s = self.k, self.stride
-        n_filters = dout.shape[1]
-        d_out = dout.transpose(0, 2, 3, 1).reshape(-1, n_filters)  # (B H' W', F)
-        np.matmul(d_out.T, self.cols, out=self.grads["W"].reshape(n_filters, -1))  # (F, C k k)
+        d_out = dout.reshape(-1, dout.shape[3])  # (B H' W', F)
+        np.matmul(self.cols.T, d_out, out=self.grads["W"].reshape(self.cols.shape[1], -1))  # (k k C, F)
         np.sum(d_out, axis=0, out=self.grads["b"])
         if not self.input_grad:
             return None
-        b, c = self.x_shape[:2]
+        b, _, _, c = self.x_shape
         h_out, w_out = self.out_hw
-        d_cols = (d_out @ self.params["W"].reshape(n_filters, -1)).reshape(b, h_out, w_out, c, k, k)
+        d_cols = (d_out @ self.params["W"].reshape(self.cols.shape[1], -1).T).reshape(b, h_out, w_out, k, k, c)
         dx = np.zeros(self.x_shape, dtype=dout.dtype)
         for i in range(k):  # col2im: window offset (i, j) of output (h, w) is input (h s + i, w s + j)
             for j in range(k):
-                dx[:, :, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_cols[
-                    :, :, :, :, i, j
-                ].transpose(0, 3, 1, 2)
+                dx[:, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_cols[:, :, :, i, j]
         return dx
 
 
@@ -215,9 +213,9 @@ def cnn(
 ) -> Sequential:
     """Conv layers (ReLU after each), flatten, dense ``hidden`` layers (ReLU), gain sqrt(2).
 
-    x: (B, C, H, W) -> (B, hidden[-1]); with the defaults (B, 4, 84, 84) -> (B, 512), the Nature torso.
+    x: (B, H, W, C) -> (B, hidden[-1]); with the defaults (B, 84, 84, 4) -> (B, 512), the Nature torso.
     """
-    (c, h, w), layers = obs_shape, []
+    (h, w, c), layers = obs_shape, []
     for filters, k, stride in conv:
         first = not layers  # no gradient is needed for the observations
         layers += [Conv2d(c, filters, k, stride, np.sqrt(2.0), rng, dtype, input_grad=not first), ReLU()]
@@ -309,7 +307,7 @@ class ActorCritic:
     """Observations -> trunk(s) -> a policy head and a value head.
 
     The trunk is an MLP of ``hidden`` sizes for vector observations (``obs_shape`` an int), or for
-    image observations (``obs_shape = (C, H, W)``, pixels in [0, 255]) the ``cnn`` torso scaled to
+    image observations (``obs_shape = (H, W, C)``, pixels in [0, 255]) the ``cnn`` torso scaled to
     [0, 1], then dense ``hidden`` layers. ``arch="shared"``: one trunk feeds both heads (A2C as the
     paper's Sec. II describes it, and baselines' Atari default); ``arch="separate"``: a policy trunk and
     a value trunk (the MLP default of Stable-Baselines3). The policy head gives logits
@@ -317,7 +315,7 @@ class ActorCritic:
     ``log_std`` parameter initialised to ``log_std_init``). Heads use orthogonal init with gain 0.01
     (policy) and 1.0 (value), hidden layers sqrt(2), as in baselines.
 
-    obs: (B, obs_dim) or (B, C, H, W) -> head: (B, action_dim), values: (B,)
+    obs: (B, obs_dim) or (B, H, W, C) -> head: (B, action_dim), values: (B,)
     """
 
     def __init__(

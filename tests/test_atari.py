@@ -25,10 +25,10 @@ def test_an_atari_id_without_ale_says_what_to_install(monkeypatch):
 def test_preprocessing_gives_stacks_of_four_84x84_grayscale_frames():
     env = Envs("PongNoFrameskip-v4", 2, seed=0)
     obs = env.reset()
-    assert obs.shape == (2, 4, 84, 84) and obs.dtype == np.uint8
+    assert obs.shape == (2, 84, 84, 4) and obs.dtype == np.uint8  # channels last
     prev = env.step(np.zeros(2, dtype=np.int64)).obs
     nxt = env.step(np.zeros(2, dtype=np.int64)).obs
-    np.testing.assert_array_equal(nxt[:, :3], prev[:, 1:])  # the stack moves on by one frame
+    np.testing.assert_array_equal(nxt[..., :3], prev[..., 1:])  # the stack moves on by one frame
     env.close()
 
 
@@ -79,5 +79,5 @@ def test_atari_trains_with_image_replay(tmp_path, capsys):
     printed = float(capsys.readouterr().out.split("replay storage: ")[1].split(" KiB")[0].replace(",", ""))
     assert frames_kib <= printed < frames_kib + 1  # uint8 frames are nearly all of it
     with np.load(summary["model"]) as data:
-        assert data["replay/obs"].dtype == np.uint8 and data["replay/obs"].shape == (2, 2, 4, 4, 84, 84)
-        assert data["param/trunk.0.W"].shape == (32, 4, 8, 8)
+        assert data["replay/obs"].dtype == np.uint8 and data["replay/obs"].shape == (2, 2, 4, 84, 84, 4)
+        assert data["param/trunk.0.W"].shape == (8, 8, 4, 32)

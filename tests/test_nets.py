@@ -79,15 +79,15 @@ def check_loss_gradients(model, obs, actions, returns, adv, weights, what):
 
 
 def naive_conv(x, w, b, stride):
-    """The definition, loop by loop: out[n, f, i, j] = b[f] + sum_{c,p,q} x[n, c, i s + p, j s + q] w[f, c, p, q]."""
-    n, _, h, wd = x.shape
-    f, _, k, _ = w.shape
+    """The definition, loop by loop: out[n, i, j, f] = b[f] + sum_{p,q,c} x[n, i s + p, j s + q, c] w[p, q, c, f]."""
+    n, h, wd, _ = x.shape
+    k, _, _, f = w.shape
     ho, wo = (h - k) // stride + 1, (wd - k) // stride + 1
-    out = np.zeros((n, f, ho, wo))
+    out = np.zeros((n, ho, wo, f))
     for i in range(ho):
         for j in range(wo):
-            patch = x[:, :, i * stride : i * stride + k, j * stride : j * stride + k]
-            out[:, :, i, j] = np.tensordot(patch, w, axes=([1, 2, 3], [1, 2, 3])) + b
+            patch = x[:, i * stride : i * stride + k, j * stride : j * stride + k, :]  # (n, k, k, c)
+            out[:, i, j] = np.tensordot(patch, w, axes=([1, 2, 3], [0, 1, 2])) + b
     return out
 
 
@@ -99,7 +99,7 @@ def test_conv2d_forward_and_gradients(seed, k, stride):
     h, w = k + stride * int(rng.integers(0, 3)) + int(rng.integers(0, stride)), k + stride * int(rng.integers(0, 3))
     layer = nets.Conv2d(c_in, c_out, k, stride, 1.0, rng)
     layer.params["b"][...] = rng.standard_normal(c_out)
-    x = rng.standard_normal((int(rng.integers(1, 4)), c_in, h, w))
+    x = rng.standard_normal((int(rng.integers(1, 4)), h, w, c_in))
     reference = naive_conv(x, layer.params["W"], layer.params["b"], stride)
     np.testing.assert_allclose(layer.forward(x), reference, rtol=1e-12, atol=1e-12)
     check_layer(layer, x, rng, f"Conv2d k{k} s{stride} x{x.shape}")
@@ -107,30 +107,30 @@ def test_conv2d_forward_and_gradients(seed, k, stride):
 
 def test_flatten_and_cnn_gradients():
     rng = np.random.default_rng(0)
-    net = nets.cnn((2, 11, 9), rng, conv=((3, 3, 2), (4, 2, 1)), hidden=(5,))
+    net = nets.cnn((11, 9, 2), rng, conv=((3, 3, 2), (4, 2, 1)), hidden=(5,))
     for k, p in net.params.items():
         if k.endswith(".b"):
             p += rng.standard_normal(p.shape)  # keep pre-activations off ReLU's kink
-    check_layer(net, rng.uniform(0, 1, (2, 2, 11, 9)), rng, "CNN", input_grad=False)  # observations need no dx
+    check_layer(net, rng.uniform(0, 1, (2, 11, 9, 2)), rng, "CNN", input_grad=False)  # observations need no dx
 
 
 def test_nature_cnn_shapes():
-    net = nets.cnn((4, 84, 84), np.random.default_rng(0), dtype=np.float32)
+    net = nets.cnn((84, 84, 4), np.random.default_rng(0), dtype=np.float32)
     assert [p.shape for p in net.params.values()] == [
-        (32, 4, 8, 8), (32,), (64, 32, 4, 4), (64,), (64, 64, 3, 3), (64,), (3136, 512), (512,)
+        (8, 8, 4, 32), (32,), (4, 4, 32, 64), (64,), (3, 3, 64, 64), (64,), (3136, 512), (512,)
     ]  # fmt: skip
-    assert net.forward(np.zeros((2, 4, 84, 84), np.float32)).shape == (2, 512)
+    assert net.forward(np.zeros((2, 84, 84, 4), np.float32)).shape == (2, 512)
     with pytest.raises(ValueError, match="too small"):
-        nets.cnn((4, 20, 20), np.random.default_rng(0))
+        nets.cnn((20, 20, 4), np.random.default_rng(0))
 
 
 @pytest.mark.parametrize("arch", ["shared", "separate"])
 def test_cnn_actor_critic_loss_gradients(arch):
     rng = np.random.default_rng(1)
-    model = nets.ActorCritic((2, 10, 10), "discrete", 3, rng, hidden=(6,), arch=arch, conv=((3, 4, 2), (4, 2, 2)))
+    model = nets.ActorCritic((10, 10, 2), "discrete", 3, rng, hidden=(6,), arch=arch, conv=((3, 4, 2), (4, 2, 2)))
     for p in model.params.values():
         p += 0.3 * rng.standard_normal(p.shape)
-    obs = rng.integers(0, 256, (4, 2, 10, 10)).astype(np.uint8)  # pixels, scaled to [0, 1] inside
+    obs = rng.integers(0, 256, (4, 10, 10, 2)).astype(np.uint8)  # pixels, scaled to [0, 1] inside
     actions, returns, adv, weights = (
         rng.integers(0, 3, 4),
         rng.standard_normal(4),

@@ -48,7 +48,7 @@ from typing import Literal
 import numpy as np
 
 import nets
-from envs import Envs, InputError, atari_wrappers, check_env_id, is_mujoco
+from envs import Envs, InputError, atari_wrappers, check_env_id, is_atari, is_mujoco
 
 
 @dataclass
@@ -109,6 +109,9 @@ class Config:
     """Normalise observations with running statistics (default: on for MuJoCo envs, off otherwise)."""
     norm_reward: bool = False
     """Scale rewards by the running std of the discounted return."""
+    workers: bool | None = None
+    """Step the envs in worker processes, one per env, beside the learner (Gymnasium's AsyncVectorEnv);
+    default: on for Atari, whose emulator is slow enough to pay for it (bench.py), off otherwise."""
     logdir: str = ""
     """Output directory (default: runs/<env>__b<buffer>_s<sample>[_p]__seed<seed>)."""
     save: str = ""
@@ -177,13 +180,13 @@ def preset_config(env: str, **overrides) -> Config:
 
 
 def resolve(config: Config) -> Config:
-    """Fill the settings whose default depends on others (logdir, save path, norm_obs)."""
+    """Fill the settings whose default depends on others (logdir, save path, norm_obs, workers)."""
     tag = f"b{config.buffer}_s{config.sample}{'_p' if config.prioritized else ''}"
     logdir = config.logdir or os.path.join("runs", f"{config.env}__{tag}__seed{config.seed}")
     norm_obs = is_mujoco(config.env) if config.norm_obs is None else config.norm_obs
-    return dataclasses.replace(
-        config, logdir=logdir, save=config.save or os.path.join(logdir, "model.npz"), norm_obs=norm_obs
-    )
+    workers = is_atari(config.env) if config.workers is None else config.workers
+    save = config.save or os.path.join(logdir, "model.npz")
+    return dataclasses.replace(config, logdir=logdir, save=save, norm_obs=norm_obs, workers=workers)
 
 
 def validate(config: Config) -> None:
@@ -634,7 +637,8 @@ def checkpoint_extra(
 
 def build(config: Config, rng: np.random.Generator, training: bool = True) -> tuple[Envs, nets.ActorCritic]:
     """The vector env and the network for ``config``."""
-    envs = Envs(config.env, config.nenvs, config.seed, config.norm_obs, config.norm_reward, config.gamma)
+    workers = training and bool(config.workers)  # evaluation and recording step in this process
+    envs = Envs(config.env, config.nenvs, config.seed, config.norm_obs, config.norm_reward, config.gamma, workers)
     envs.training = training
     model = nets.ActorCritic(
         envs.obs_shape if envs.images else envs.obs_shape[0],

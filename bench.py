@@ -1,13 +1,15 @@
 """Speed of A2CER on this machine, as ratios measured in one run.
 
-    python bench.py                       # CartPole-v1 and Hopper-v5, 16 envs x 5 steps
+    python bench.py                       # CartPole-v1, Hopper-v5, PongNoFrameskip-v4; 16 envs x 5 steps
     python bench.py --env CartPole-v1 --json
 
-For each env it measures (1) the raw steps/s of the same vector env the trainer uses, stepped with
-random actions; (2) training steps/s of A2C (``--buffer 0``); (3) training steps/s with replay
-(``--buffer 10 --sample 5``); (4) each training figure as a ratio of (1); (5) where the training time
-goes; (6) peak memory, and the memory growth between the middle and the end of a longer replay run.
-The three speeds are measured in turn within each repeat (so a noisy neighbour hits all of them
+For each env it measures (1) the raw steps/s of the same vector env the trainer uses (in worker
+processes where training uses them: Atari), stepped with random actions; (2) training steps/s of A2C
+(``--buffer 0``); (3) training steps/s with replay (``--buffer 10 --sample 5``); (4) each training
+figure as a ratio of (1); (5) where the training time goes; (6) peak memory, and the memory growth
+between the middle and the end of a longer replay run; for Atari games also (7) the same speeds in
+emulator frames per second (4 per agent step). Pong is left out of the default list when ale-py is
+not installed. The three speeds are measured in turn within each repeat (so a noisy neighbour hits all of them
 alike) and each figure is the median over the repeats, after a warm-up. Training is
 ``a2cer.train``'s own loop body, ``a2cer.update_once``, without the file output; the time per phase
 is the one it records in every run's summary.json.
@@ -26,7 +28,10 @@ import time
 
 import numpy as np
 
-from envs import Envs
+import envs
+from envs import Envs, is_atari
+
+ATARI_FRAME_SKIP = 4  # emulator frames per agent step (envs.atari_wrappers)
 
 
 def rss_mb() -> float:
@@ -66,10 +71,11 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
     base = dict(nenvs=nenvs, nsteps=nsteps, seed=0, quiet=True, logdir="/tmp/a2cer-bench")
     a2c = a2cer.start_run(a2cer.resolve(a2cer.preset_config(env_id, **base)))
     replay = a2cer.start_run(a2cer.resolve(a2cer.preset_config(env_id, buffer=10, sample=5, **base)))
-    raw_envs, rng = Envs(env_id, nenvs, seed=0), np.random.default_rng(0)
+    raw_envs = Envs(env_id, nenvs, seed=0, workers=a2c.config.workers)  # the same kind of vector env
+    rng = np.random.default_rng(0)
     raw_envs.reset()
-    run_updates(a2c, 20)  # warm-up; the replay run also fills its lists
-    run_updates(replay, 20)
+    run_updates(a2c, 5)  # warm-up; the replay run also fills its lists
+    run_updates(replay, replay.config.buffer + 2)
     raw_steps_per_second(raw_envs, rng, seconds / 4)
     for run in (a2c, replay):
         run.seconds = dict.fromkeys(a2cer.PHASES, 0.0)
@@ -79,9 +85,10 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
         a2c_sps.append(train_steps_per_second(a2c, seconds))
         replay_sps.append(train_steps_per_second(replay, seconds))
     # Memory: the replay lists are full after 10 updates; RSS must stay flat from the middle to the end.
-    run_updates(replay, max(20, int(replay_sps[-1] * seconds / (nenvs * nsteps))))
+    updates = max(3, int(replay_sps[-1] * seconds / (nenvs * nsteps)))
+    run_updates(replay, updates)
     middle = rss_mb()
-    run_updates(replay, max(20, int(replay_sps[-1] * seconds / (nenvs * nsteps))))
+    run_updates(replay, updates)
     end = rss_mb()
     result = {
         "env": env_id,
@@ -90,6 +97,8 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
         "raw_sps": float(np.median(raw)),
         "a2c_sps": float(np.median(a2c_sps)),
         "replay_sps": float(np.median(replay_sps)),
+        "frames_per_step": ATARI_FRAME_SKIP if is_atari(env_id) else 1,
+        "workers": a2c.config.workers,
     }
     result["a2c_ratio"] = result["a2c_sps"] / result["raw_sps"]
     result["replay_ratio"] = result["replay_sps"] / result["raw_sps"]
@@ -98,18 +107,22 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
     result["replay_storage_mb"] = replay.replay.data.nbytes / 2**20
     for name, run in (("a2c", a2c), ("replay", replay)):
         result[f"{name}_breakdown"] = {k: v / sum(run.seconds.values()) for k, v in run.seconds.items()}
-    for envs in (raw_envs, a2c.envs, replay.envs):
-        envs.close()
+    for vector_env in (raw_envs, a2c.envs, replay.envs):
+        vector_env.close()
     return result
 
 
 def print_table(results: list[dict]) -> None:
-    print(f"{'env':<16}{'raw steps/s':>12}{'A2C':>10}{'ratio':>7}{'replay':>10}{'ratio':>7}{'peak MB':>9}{'growth':>8}")
+    print(f"{'env':<20}{'raw steps/s':>12}{'A2C':>10}{'ratio':>7}{'replay':>10}{'ratio':>7}{'peak MB':>9}{'growth':>8}")
     for r in results:
         print(
-            f"{r['env']:<16}{r['raw_sps']:>12,.0f}{r['a2c_sps']:>10,.0f}{r['a2c_ratio']:>7.2f}"
+            f"{r['env']:<20}{r['raw_sps']:>12,.0f}{r['a2c_sps']:>10,.0f}{r['a2c_ratio']:>7.2f}"
             f"{r['replay_sps']:>10,.0f}{r['replay_ratio']:>7.2f}{r['peak_rss_mb']:>9.0f}{r['rss_growth_mb']:>8.1f}"
         )
+    for r in results:
+        if r["frames_per_step"] > 1:
+            frames = ", ".join(f"{k} {r[f'{k}_sps'] * r['frames_per_step']:,.0f}" for k in ("raw", "a2c", "replay"))
+            print(f"{r['env']} frames/s: {frames}")
     for r in results:
         for name in ("a2c", "replay"):
             parts = ", ".join(f"{k} {v:.0%}" for k, v in r[f"{name}_breakdown"].items())
@@ -118,7 +131,8 @@ def print_table(results: list[dict]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", nargs="+", default=["CartPole-v1", "Hopper-v5"], help="environment ids")
+    default_envs = ["CartPole-v1", "Hopper-v5"] + (["PongNoFrameskip-v4"] if envs.ale_py is not None else [])
+    parser.add_argument("--env", nargs="+", default=default_envs, help="environment ids (default: %(default)s)")
     parser.add_argument("--nenvs", type=int, default=16, help="parallel environments")
     parser.add_argument("--nsteps", type=int, default=5, help="steps per update (t_max)")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; each figure is their median")

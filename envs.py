@@ -1,6 +1,8 @@
 """Synchronous vectorized Gymnasium environments: the paper's parallel "threads" (Algorithm 1).
 
-``Envs`` steps N copies of one Gymnasium environment in lock-step, keeps every finished episode's
+``Envs`` steps N copies of one Gymnasium environment in lock-step (in this process, or with
+``workers=True`` one worker process per copy, Gymnasium's ``AsyncVectorEnv``, so that a slow
+emulator uses the second core), keeps every finished episode's
 return, length and thread index, clips Gaussian actions to the action bounds, and holds the running
 statistics for observation normalisation and return-based reward scaling.
 
@@ -27,6 +29,7 @@ Example:
 from __future__ import annotations
 
 import difflib
+import signal
 import time
 from dataclasses import dataclass, field
 
@@ -90,18 +93,30 @@ def atari_wrappers(env_id: str) -> tuple[dict, list]:
     return {"frameskip": 1}, wrappers
 
 
-def make_vector_env(env_id: str, num_envs: int) -> gym.vector.VectorEnv:
-    """Gymnasium's NumPy vector env where the id has one (CartPole), a ``SyncVectorEnv`` otherwise."""
+def make_vector_env(env_id: str, num_envs: int, workers: bool = False) -> gym.vector.VectorEnv:
+    """Gymnasium's NumPy vector env where the id has one (CartPole), a ``SyncVectorEnv`` otherwise, or
+    with ``workers`` an ``AsyncVectorEnv`` (one forked process per env, observations in shared memory).
+
+    The workers ignore SIGINT and SIGTERM (a Ctrl-C reaches the whole process group): the trainer
+    handles them, checkpoints and closes the workers itself.
+    """
     spec = check_env_id(env_id)
     mode = "vector_entry_point" if spec.vector_entry_point is not None else "sync"
     kwargs, wrappers = atari_wrappers(env_id)
     if wrappers:
         kwargs["wrappers"] = wrappers
+    if workers:
+        mode, kwargs["vector_kwargs"] = "async", {"context": "fork"}  # forked workers inherit SIG_IGN
+    ignored = (signal.SIGINT, signal.SIGTERM) if workers else ()
+    previous = {s: signal.signal(s, signal.SIG_IGN) for s in ignored}
     try:
         return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, **kwargs)
     except gym.error.DependencyNotInstalled as e:
         need = "pip install -r requirements-atari.txt" if wrappers else "pip install -r requirements.txt"
         raise InputError(f"{env_id} needs a package that is not installed: {need} ({e})") from None
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class RunningMeanStd:
@@ -163,9 +178,10 @@ class Envs:
         norm_obs: bool = False,
         norm_reward: bool = False,
         gamma: float = 0.99,
+        workers: bool = False,
     ):
         self.env_id = env_id
-        self.env = make_vector_env(env_id, num_envs)
+        self.env = make_vector_env(env_id, num_envs, workers)
         self.num_envs = num_envs
         self.seed = seed
         obs_space, act_space = self.env.single_observation_space, self.env.single_action_space

@@ -1,5 +1,6 @@
 """a2cer.py: returns, V-trace, the replay buffer, the minibatch rule, the run outputs and learning."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -290,6 +291,32 @@ def test_same_seed_same_numbers(tmp_path, replay):
         np.testing.assert_array_equal(ma[k], mb[k], err_msg=k)
     c = a2cer.train(short_config(tmp_path, "c", seed=4, **replay))
     assert monitor_returns(c["logdir"]) != monitor_returns(a["logdir"])
+
+
+def test_worker_processes_step_the_same_envs_as_this_process():
+    rng = np.random.default_rng(0)
+    local, workers = Envs("InvertedPendulum-v5", 3, seed=5), Envs("InvertedPendulum-v5", 3, seed=5, workers=True)
+    np.testing.assert_array_equal(local.reset(), workers.reset())
+    resets = 0
+    for _ in range(40):  # random actions topple the pendulum: episode ends and autoresets happen
+        actions = rng.uniform(-3, 3, (3, 1))
+        a, b = local.step(actions), workers.step(actions)
+        for field in dataclasses.fields(a):
+            np.testing.assert_array_equal(getattr(a, field.name), getattr(b, field.name), err_msg=field.name)
+        resets += int(a.reset_step.sum())
+    assert resets > 0 and type(workers.env).__name__ == "AsyncVectorEnv"
+    local.close()
+    workers.close()
+
+
+def test_training_with_worker_processes_gives_the_same_model(tmp_path):
+    kw = dict(env="InvertedPendulum-v5", total_steps=1600, buffer=2, sample=1)
+    a = a2cer.train(short_config(tmp_path, "local", workers=False, **kw))
+    b = a2cer.train(short_config(tmp_path, "workers", workers=True, **kw))
+    assert monitor_returns(a["logdir"]) == monitor_returns(b["logdir"]) and a["episodes"] > 10
+    ma, mb = model_arrays(a["model"]), model_arrays(b["model"])
+    for k in ma:
+        np.testing.assert_array_equal(ma[k], mb[k], err_msg=k)
 
 
 def test_cli_run_writes_the_four_outputs_and_eval_reads_them(tmp_path):

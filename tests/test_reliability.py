@@ -137,6 +137,21 @@ def wait_for_rows(path, rows, proc, timeout=120):
     raise AssertionError(f"{path} never got {rows} rows (exit {proc.poll()})")
 
 
+def test_ctrl_c_with_worker_processes_checkpoints_and_exits_130(tmp_path):
+    """Ctrl-C signals the whole process group: the env workers ignore it, the trainer stops cleanly."""
+    logdir = tmp_path / "run"
+    flags = ["--env", "CartPole-v1", "--workers", "--total-steps", str(TOTAL), "--log-interval", "25"]
+    cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), *flags, "--logdir", str(logdir)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    wait_for_rows(logdir / "progress.csv", 3, proc)
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGINT, err
+    assert "stopped by SIGINT" in out and "Traceback" not in err
+    with np.load(logdir / "model.npz") as data:
+        assert data["counters"][0] == json.loads((logdir / "summary.json").read_text())["steps"]
+
+
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])
 def test_interrupt_then_resume(tmp_path, how):
     logdir = tmp_path / "run"

@@ -130,29 +130,33 @@ class Config:
     """Print nothing while training."""
 
 
+# Tianshou's MuJoCo A2C benchmark settings (16 envs x 5 steps, RMSProp lr 7e-4 decayed linearly,
+# GAE 0.95, return normalisation, log-std initialised to -0.5), with the entropy bonus off: in our
+# Hopper tuning runs (1M steps, seed 1) entropy 0.01 ended at a running mean of 883, entropy 0 at 999.
+MUJOCO_A2C = {
+    "gae_lambda": 0.95,
+    "lr_schedule": "linear",
+    "norm_obs": True,
+    "norm_reward": True,
+    "log_std_init": -0.5,
+    "ent_coef": 0.0,
+}
+
 # Per-environment presets: applied by ``preset_config`` and the CLI, any explicit flag overrides them.
 PRESETS: dict[str, dict] = {
     # RL Baselines3 Zoo a2c.yml (CartPole-v1: n_envs 8, ent_coef 0.0).
     "CartPole-v1": {"nenvs": 8, "ent_coef": 0.0},
-    # RL Baselines3 Zoo a2c.yml (MountainCar-v0: n_envs 16, normalize obs, ent_coef 0.0).
-    "MountainCar-v0": {"nenvs": 16, "ent_coef": 0.0, "norm_obs": True},
+    # RL Baselines3 Zoo a2c.yml (MountainCar-v0: n_envs 16, ent_coef 0.0, normalize: VecNormalize's
+    # observation and reward normalisation). With observations only, our median was -129.6 at 1M.
+    "MountainCar-v0": {"nenvs": 16, "ent_coef": 0.0, "norm_obs": True, "norm_reward": True},
     # Our tuning runs (README, "Results"; 3 seeds each of lr 1e-3, 2e-3 and 3e-3 with 8 envs): 8 envs,
     # lr 3e-3 decayed linearly, no entropy bonus, observation normalisation (on for MuJoCo anyway).
     "InvertedPendulum-v5": {"nenvs": 8, "lr": 3e-3, "lr_schedule": "linear", "ent_coef": 0.0, "norm_obs": True},
-    # Tianshou's MuJoCo A2C benchmark settings (16 envs x 5 steps, RMSProp lr 7e-4 decayed linearly,
-    # GAE 0.95, return normalisation, log-std initialised to -0.5), with the entropy bonus off: in our
-    # Hopper tuning runs (1M steps, seed 1) entropy 0.01 ended at a running mean of 883, entropy 0 at 999.
-    **{
-        env: {
-            "gae_lambda": 0.95,
-            "lr_schedule": "linear",
-            "norm_obs": True,
-            "norm_reward": True,
-            "log_std_init": -0.5,
-            "ent_coef": 0.0,
-        }
-        for env in ("Hopper-v5", "HalfCheetah-v5", "Humanoid-v5")
-    },
+    "Hopper-v5": MUJOCO_A2C,
+    # HalfCheetah: 4 envs, four times the updates per env step (the Zoo's A2C, 3041, uses 1 env). Our
+    # runs, seeds 1-3 at 1M: median 1530 with 4 envs, 1327 with 16.
+    "HalfCheetah-v5": {**MUJOCO_A2C, "nenvs": 4},
+    "Humanoid-v5": MUJOCO_A2C,
     # OpenAI baselines' Atari A2C (Sec. IV-A's baseline): the Nature CNN shared by policy and value,
     # dense 512, TensorFlow's RMSProp, and the baselines defaults otherwise (16 envs x 5 steps, lr 7e-4,
     # entropy 0.01). With PyTorch's RMSProp the first updates collapsed the policy's entropy to 0.
@@ -595,6 +599,9 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
     obs = envs.normalize_obs(batch.obs)  # (N, M, T + 1, *obs_shape)
     returns, advantages, weights = batch.returns, None, None
     if config.correction == "vtrace":
+        # A second forward pass, over every row (s_T too): the loss below runs its own over the valid rows.
+        # One shared pass measured 5% faster on CartPole, but BLAS rounds a row differently in a batch of
+        # another size, so it would no longer reproduce the V-trace runs in the README bit for bit.
         n, m, t1 = obs.shape[:3]
         head, values = model.forward(obs.reshape(-1, *envs.obs_shape))
         head = head.reshape(n, m, t1, -1)[:, :, :-1].reshape(n * m * (t1 - 1), -1)

@@ -173,17 +173,22 @@ def pyplot():
 
 
 def plot_runs(run_dirs: list[str], out: str, window: int = 100) -> list[list[str]]:
-    """Learning curves of ``run_dirs`` (one curve per setting, seeds averaged) written to ``out``.
-
-    -> the legend labels of each panel (here one panel).
+    """Learning curves of ``run_dirs`` written to ``out``: one panel per env, in the order the runs come,
+    one curve per setting (seeds averaged). -> the legend labels of each panel.
     """
-    fig, ax = pyplot().subplots(figsize=(7, 4.5))
-    labels = draw_curves(ax, group_runs(run_dirs), window)
-    ax.set_ylabel(f"Reward (running mean of {window} episodes)")
-    ax.set_title("Mean over seeds, band: one standard deviation")
+    by_env: dict[str, list[str]] = {}
+    for d in run_dirs:
+        by_env.setdefault(read_config(d)["env"], []).append(d)
+    fig, axes = pyplot().subplots(1, len(by_env), figsize=(1.5 + 5.5 * len(by_env), 4.5), squeeze=False)
+    labels = []
+    for ax, (env, dirs) in zip(axes[0], by_env.items(), strict=True):
+        labels.append(draw_curves(ax, group_runs(dirs), window))
+        ax.set_title(env)
+    axes[0][0].set_ylabel(f"Reward (running mean of {window} episodes)")
+    fig.suptitle("Mean over seeds, band: one standard deviation", fontsize=10)
     fig.tight_layout()
     save_figure(fig, out)
-    return [labels]
+    return labels
 
 
 def table2_panels(env_dir: str, env: str) -> list[tuple[str, dict[str, list[str]]]]:

@@ -77,6 +77,17 @@ def test_curves_group_seeds_into_one_labelled_curve(tmp_path, ext):
     assert out.stat().st_size > 1000
 
 
+def test_curves_of_several_envs_get_one_panel_each(tmp_path):
+    dirs = synthetic_seeds(tmp_path, "hop", 2, 900, env="Hopper-v5", buffer=0, sample=0)
+    dirs += synthetic_seeds(tmp_path, "cheetah", 2, 1500, env="HalfCheetah-v5", buffer=0, sample=0)
+    dirs += synthetic_seeds(tmp_path, "hop-replay", 2, 950, env="Hopper-v5", buffer=5, sample=2)
+    labels = plots.plot_runs(dirs, str(tmp_path / "fig.png"))
+    assert labels == [
+        ["Hopper-v5: Baseline", "Hopper-v5: Buffer size 5, sample size 2"],
+        ["HalfCheetah-v5: Baseline"],
+    ]
+
+
 def test_table2_grid_has_three_panels_per_env(tmp_path):
     env_dir = tmp_path / "sweep" / "CartPole-v1"
     synthetic_seeds(env_dir, "b0", 2, 10, buffer=0, sample=0)

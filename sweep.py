@@ -175,9 +175,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="sweep folder; each run gets OUT/<env>/<setting>__seed<S>")
     parser.add_argument("--env", "--envs", dest="envs", nargs="+", help="Gymnasium ids (with --table2: a subset)")
-    parser.add_argument("--setting", action="append", help="a2cer.py flags of one setting (repeat the option)")
+    parser.add_argument(
+        "--setting",
+        action="append",
+        help="a2cer.py flags of one setting, quoted (repeat the option); one flag alone: --setting=--norm-reward",
+    )
     parser.add_argument("--table2", action="store_true", help="the settings of the paper's Table II per env")
-    parser.add_argument("--flags", default="", help='flags added to every run, e.g. "--correction vtrace"')
+    parser.add_argument(
+        "--flags", default="", help='flags added to every run, e.g. "--correction vtrace"; one flag: --flags=--workers'
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="seeds of every setting")
     parser.add_argument("--total-steps", type=int, help="steps of every run (--table2: per-env defaults)")
     parser.add_argument("--threshold", type=float, help="running-mean return that counts as solved")

@@ -152,7 +152,10 @@ PRESETS: dict[str, dict] = {
     # Our tuning runs (README, "Results"; 3 seeds each of lr 1e-3, 2e-3 and 3e-3 with 8 envs): 8 envs,
     # lr 3e-3 decayed linearly, no entropy bonus, observation normalisation (on for MuJoCo anyway).
     "InvertedPendulum-v5": {"nenvs": 8, "lr": 3e-3, "lr_schedule": "linear", "ent_coef": 0.0, "norm_obs": True},
-    "Hopper-v5": MUJOCO_A2C,
+    # Hopper: log-std 0 and lr 1e-3. Our runs, seeds 1-3 at 1M: the settings above stood still on two
+    # seeds (998, 999: 1000 steps of the alive bonus); log-std 0 hopped on all three but fell often (median
+    # 975); entropy 0.01 (Tianshou's) 883 and 898; 4 envs 985; log-std 0 with lr 1e-3 median 1258.
+    "Hopper-v5": {**MUJOCO_A2C, "log_std_init": 0.0, "lr": 1e-3},
     # HalfCheetah: 4 envs, four times the updates per env step (the Zoo's A2C, 3041, uses 1 env). Our
     # runs, seeds 1-3 at 1M: median 1530 with 4 envs, 1327 with 16.
     "HalfCheetah-v5": {**MUJOCO_A2C, "nenvs": 4},

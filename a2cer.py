@@ -711,6 +711,9 @@ def prepare_logdir(config: Config) -> None:
         os.remove(p)
 
 
+PHASES = ("acting", "env stepping", "replay sampling", "learning")  # where update_once spends its time
+
+
 @dataclass
 class Run:
     """What Algorithm 1's loop carries from one update to the next (made by ``start_run``)."""
@@ -727,9 +730,6 @@ class Run:
     step: int = 0  # env steps so far, over all threads
     update: int = 0
     seconds: dict[str, float] = dataclasses.field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
-
-
-PHASES = ("acting", "env stepping", "replay sampling", "learning")  # where update_once spends its time
 
 
 def start_run(config: Config) -> Run:
@@ -750,15 +750,19 @@ def start_run(config: Config) -> Run:
         replay,
         n_updates=math.ceil(config.total_steps / (n * t)),
     )
-    if config.load or config.resume:
-        extra = load_into(config.save if config.resume else config.load, model, run.opt, envs)
-        if config.resume:  # go on exactly where the checkpoint stopped, but for the env states
-            rng.bit_generator.state = json.loads(str(extra["rng"]))
-            run.step, run.update = (int(x) for x in extra["counters"])
-            if replay is not None:
-                replay.load_state_dict(extra)
-    envs.seed = config.seed + run.update  # a resumed run starts fresh episodes, not the first ones again
-    run.obs = envs.reset()
+    try:
+        if config.load or config.resume:
+            extra = load_into(config.save if config.resume else config.load, model, run.opt, envs)
+            if config.resume:  # go on exactly where the checkpoint stopped, but for the env states
+                rng.bit_generator.state = json.loads(str(extra["rng"]))
+                run.step, run.update = (int(x) for x in extra["counters"])
+                if replay is not None:
+                    replay.load_state_dict(extra)
+        envs.seed = config.seed + run.update  # a resumed run starts fresh episodes, not the first ones again
+        run.obs = envs.reset()
+    except BaseException:  # an unfit checkpoint: no env (or env worker process) is left behind
+        envs.close()
+        raise
     return run
 
 
@@ -806,7 +810,11 @@ def train(config: Config) -> dict:
     prepare_logdir(config)
     run = start_run(config)
     preset = PRESETS.get(config.env, {})
-    log = RunLog(config, preset, resume_step=run.step if config.resume else None)
+    try:
+        log = RunLog(config, preset, resume_step=run.step if config.resume else None)
+    except BaseException:
+        run.envs.close()
+        raise
     progress = ProgressLine(config.total_steps, config.quiet, run.step)
     if not config.quiet:
         print(

@@ -1,6 +1,7 @@
 """Bad input, interruptions, resume, divergence: nothing a user did or suffered costs them a run."""
 
 import json
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -68,6 +69,16 @@ def test_mismatched_checkpoint_is_refused(finished_run, tmp_path, args, message)
     out = cli("--load", str(finished_run / "model.npz"), *args, "--logdir", str(tmp_path / "new"))
     assert_one_line_error(out, message)
     assert not (tmp_path / "new").exists()
+
+
+def test_an_unfit_checkpoint_leaves_no_env_worker_process_behind(finished_run, tmp_path):
+    config = a2cer.preset_config(
+        "CartPole-v1", hidden=(32,), workers=True, load=str(finished_run / "model.npz"), logdir=str(tmp_path / "r")
+    )
+    with pytest.raises(a2cer.InputError, match="but this network needs") as error:
+        a2cer.train(config)
+    # The traceback (kept, as a notebook keeps the last one) still references the envs: closed all the same.
+    assert error.traceback and multiprocessing.active_children() == []
 
 
 @pytest.mark.parametrize(

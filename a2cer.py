@@ -32,6 +32,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
 import json
@@ -544,8 +545,8 @@ def collect(
     """
     nsteps = seg.rewards.shape[2]
     episodes = []
-    values = np.zeros((envs.num_envs, nsteps + 1))  # (N, T + 1): V(s_0) ... V(s_T)
     shared = model.arch == "shared"
+    values = np.zeros((envs.num_envs, nsteps + 1)) if shared else None  # (N, T + 1): V(s_0) ... V(s_T)
     for t in range(nsteps):
         if shared:  # one pass of the shared trunk gives both heads (the Atari CNN: no second pass later)
             head, values[:, t] = model.forward(envs.normalize_obs(obs))
@@ -808,33 +809,33 @@ def train(config: Config) -> dict:
     config = resolve(config)
     validate(config)
     prepare_logdir(config)
-    run = start_run(config)
-    preset = PRESETS.get(config.env, {})
-    try:
-        log = RunLog(config, preset, resume_step=run.step if config.resume else None)
-    except BaseException:
-        run.envs.close()
-        raise
-    progress = ProgressLine(config.total_steps, config.quiet, run.step)
-    if not config.quiet:
-        print(
-            f"A2CER on {config.env}: {config.nenvs} threads x {config.nsteps} steps, "
-            f"buffer {config.buffer}, sample {config.sample}"
-        )
-        if preset:
-            print(f"preset for {config.env}: {preset} (explicit flags override it)")
-        if run.replay is not None:
-            print(f"replay storage: {run.replay.data.nbytes / 2**10:,.0f} KiB, preallocated (stays flat)")
-        if config.resume:
-            print(f"resuming {config.logdir} at step {run.step:,} (episodes in flight restart)")
-    recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C: mean of the last 100 episodes
     stop: dict = {"signal": None}
 
     def on_signal(signum, frame):
         stop["signal"] = signal.Signals(signum).name
 
-    old_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with contextlib.ExitStack() as cleanup:  # undone in reverse order, however the run ends
+        run = start_run(config)
+        cleanup.callback(run.envs.close)
+        preset = PRESETS.get(config.env, {})
+        log = RunLog(config, preset, resume_step=run.step if config.resume else None)
+        cleanup.callback(log.close)
+        progress = ProgressLine(config.total_steps, config.quiet, run.step)
+        cleanup.callback(progress.done)
+        if not config.quiet:
+            print(
+                f"A2CER on {config.env}: {config.nenvs} threads x {config.nsteps} steps, "
+                f"buffer {config.buffer}, sample {config.sample}"
+            )
+            if preset:
+                print(f"preset for {config.env}: {preset} (explicit flags override it)")
+            if run.replay is not None:
+                print(f"replay storage: {run.replay.data.nbytes / 2**10:,.0f} KiB, preallocated (stays flat)")
+            if config.resume:
+                print(f"resuming {config.logdir} at step {run.step:,} (episodes in flight restart)")
+        recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C: mean of the last 100 episodes
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            cleanup.callback(signal.signal, sig, signal.signal(sig, on_signal))  # restores the old handler
         while run.update < run.n_updates and stop["signal"] is None:
             try:
                 episodes, stats = update_once(run)
@@ -852,12 +853,6 @@ def train(config: Config) -> dict:
                 save_run(run)
             progress.show(run.step, recent, force=last)
         save_run(run)
-    finally:
-        for s, h in old_handlers.items():
-            signal.signal(s, h)
-        log.close()
-        run.envs.close()
-        progress.done()
     summary = {
         "env": config.env,
         "logdir": config.logdir,

@@ -114,7 +114,11 @@ NOT_A_SETTING = ("seed", "logdir", "save", "load", "quiet", "overwrite", "resume
 
 
 def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:
-    """Run directories grouped by their config without seed, logdir and output paths; keyed by label."""
+    """Run directories grouped by their config without seed, logdir and output paths; keyed by label.
+
+    Groups whose paper label is the same (two baselines with different learning rates, say) get the
+    settings in which they differ appended, so that no curve hides another.
+    """
     groups: dict[tuple, list[str]] = {}
     names: dict[tuple, str] = {}
     for d in run_dirs:
@@ -122,6 +126,11 @@ def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:
         key = tuple(sorted((k, str(v)) for k, v in config.items() if k not in NOT_A_SETTING))
         groups.setdefault(key, []).append(d)
         names[key] = f"{config['env']}: {label(config)}"
+    for name in set(names.values()):
+        same = [dict(k) for k in groups if names[k] == name]
+        differing = sorted({k for k, v in same[0].items() if any(other[k] != v for other in same)})
+        for key in (k for k in groups if names[k] == name and differing):
+            names[key] += ", " + ", ".join(f"{k} {dict(key)[k]}" for k in differing)
     return {names[k]: v for k, v in groups.items()}
 
 

@@ -88,6 +88,19 @@ def test_curves_of_several_envs_get_one_panel_each(tmp_path):
     ]
 
 
+def test_settings_with_the_same_label_keep_their_own_curves(tmp_path):
+    dirs = synthetic_seeds(tmp_path, "slow", 2, 10, buffer=0, sample=0)
+    dirs += synthetic_seeds(tmp_path, "fast", 1, 30, buffer=0, sample=0, lr=0.002, lr_schedule="linear")
+    groups = plots.group_runs(dirs)
+    assert sorted(groups) == [
+        "CartPole-v1: Baseline, lr 0.0007, lr_schedule constant",
+        "CartPole-v1: Baseline, lr 0.002, lr_schedule linear",
+    ]
+    assert [len(v) for v in groups.values()] == [2, 1]
+    labels = plots.plot_runs(dirs, str(tmp_path / "fig.png"))
+    assert len(labels[0]) == 2
+
+
 def test_table2_grid_has_three_panels_per_env(tmp_path):
     env_dir = tmp_path / "sweep" / "CartPole-v1"
     synthetic_seeds(env_dir, "b0", 2, 10, buffer=0, sample=0)

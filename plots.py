@@ -126,11 +126,16 @@ def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:
         key = tuple(sorted((k, str(v)) for k, v in config.items() if k not in NOT_A_SETTING))
         groups.setdefault(key, []).append(d)
         names[key] = f"{config['env']}: {label(config)}"
-    for name in set(names.values()):
-        same = [dict(k) for k in groups if names[k] == name]
-        differing = sorted({k for k, v in same[0].items() if any(other[k] != v for other in same)})
-        for key in (k for k in groups if names[k] == name and differing):
-            names[key] += ", " + ", ".join(f"{k} {dict(key)[k]}" for k in differing)
+    keys_by_name: dict[str, list[tuple]] = {}
+    for key in groups:
+        keys_by_name.setdefault(names[key], []).append(key)
+    for keys in keys_by_name.values():
+        settings = [dict(key) for key in keys]
+        fields = {field for s in settings for field in s}  # runs of older versions may lack a field
+        differing = sorted(f for f in fields if len({s.get(f) for s in settings}) > 1)
+        for key, s in zip(keys, settings, strict=True):
+            if differing:
+                names[key] += ", " + ", ".join(f"{f} {s.get(f, 'unset')}" for f in differing)
     return {names[k]: v for k, v in groups.items()}
 
 

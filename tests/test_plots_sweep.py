@@ -101,6 +101,20 @@ def test_settings_with_the_same_label_keep_their_own_curves(tmp_path):
     assert len(labels[0]) == 2
 
 
+def test_same_label_runs_of_an_older_version_without_a_field_still_plot(tmp_path):
+    dirs = synthetic_seeds(tmp_path, "new", 1, 10, buffer=0, sample=0)
+    old = synthetic_seeds(tmp_path, "old", 1, 20, buffer=0, sample=0)[0]
+    with open(os.path.join(old, "config.json")) as f:
+        config = json.load(f)
+    del config["config"]["correction"]  # a field added after this run was made
+    with open(os.path.join(old, "config.json"), "w") as f:
+        json.dump(config, f)
+    assert sorted(plots.group_runs([*dirs, old])) == [
+        "CartPole-v1: Baseline, correction none",
+        "CartPole-v1: Baseline, correction unset",
+    ]
+
+
 def test_table2_grid_has_three_panels_per_env(tmp_path):
     env_dir = tmp_path / "sweep" / "CartPole-v1"
     synthetic_seeds(env_dir, "b0", 2, 10, buffer=0, sample=0)

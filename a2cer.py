@@ -100,11 +100,11 @@ class Config:
     log_std_init: float = 0.0
     """Initial log standard deviation of the Gaussian policy (continuous actions)."""
     hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes of each trunk."""
+    """Hidden layer sizes of each trunk; for Atari, the dense layers after the convolutions."""
     arch: Literal["shared", "separate"] = "separate"
     """shared: one trunk for policy and value (paper, Sec. II); separate: one trunk each (SB3's default)."""
     activation: Literal["tanh", "relu"] = "tanh"
-    """Hidden-layer activation."""
+    """Hidden-layer activation of the MLP trunks; the Atari CNN always uses ReLU, as the Nature DQN."""
     dtype: Literal["float32", "float64"] = "float32"
     """Floating-point type of the network (float32 is faster; the gradient checks run in float64)."""
     norm_obs: bool | None = None

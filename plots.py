@@ -156,15 +156,31 @@ def curve(run_dirs: list[str], window: int, points: int = 200) -> tuple[np.ndarr
     return x, np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
 
 
+# Height the legend under a panel takes per curve, in inches (LEGEND_FONTSIZE points and line spacing).
+LEGEND_FONTSIZE = 7
+LEGEND_INCHES_PER_CURVE = 0.15
+
+
 def draw_curves(ax, groups: dict[str, list[str]], window: int) -> list[str]:
-    """One curve per group (mean over its seeds, band of one standard deviation) on ``ax``. -> the labels."""
+    """One curve per group (mean over its seeds, band of one standard deviation) on ``ax``. -> the labels.
+
+    The legend goes under the panel, below the x label, so that it never covers a curve.
+    """
+    from matplotlib.transforms import ScaledTranslation
+
     for name, dirs in groups.items():
         x, mean, std = curve(dirs, window)
-        (line,) = ax.plot(x, mean, label=f"{name} ({len(dirs)} seeds)")
+        (line,) = ax.plot(x, mean, label=f"{name} ({len(dirs)} seed{'s' * (len(dirs) > 1)})")
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("Steps")
-    ax.legend(fontsize=7)
+    below_x_label = ax.transAxes + ScaledTranslation(0, -40 / 72, ax.figure.dpi_scale_trans)  # 40 points down
+    ax.legend(fontsize=LEGEND_FONTSIZE, loc="upper center", bbox_to_anchor=(0.5, 0), bbox_transform=below_x_label)
     return list(groups)
+
+
+def legend_inches(panels: list[dict[str, list[str]]]) -> float:
+    """Figure height to add for the tallest legend among ``panels`` (one dict of groups per panel)."""
+    return 0.3 + LEGEND_INCHES_PER_CURVE * max(len(groups) for groups in panels)
 
 
 def save_figure(fig, out: str) -> None:
@@ -193,10 +209,12 @@ def plot_runs(run_dirs: list[str], out: str, window: int = 100) -> list[list[str
     by_env: dict[str, list[str]] = {}
     for d in run_dirs:
         by_env.setdefault(read_config(d)["env"], []).append(d)
-    fig, axes = pyplot().subplots(1, len(by_env), figsize=(1.5 + 5.5 * len(by_env), 4.5), squeeze=False)
+    panels = {env: group_runs(dirs) for env, dirs in by_env.items()}
+    size = (1.5 + 5.5 * len(panels), 4.5 + legend_inches(list(panels.values())))
+    fig, axes = pyplot().subplots(1, len(panels), figsize=size, squeeze=False)
     labels = []
-    for ax, (env, dirs) in zip(axes[0], by_env.items(), strict=True):
-        labels.append(draw_curves(ax, group_runs(dirs), window))
+    for ax, (env, groups) in zip(axes[0], panels.items(), strict=True):
+        labels.append(draw_curves(ax, groups, window))
         ax.set_title(env)
     axes[0][0].set_ylabel(f"Reward (running mean of {window} episodes)")
     fig.suptitle("Mean over seeds, band: one standard deviation", fontsize=10)
@@ -251,10 +269,12 @@ def plot_table2(sweep_dir: str, out: str, window: int = 100) -> list[list[str]]:
     envs = [e for e in TABLE2_ENVS if os.path.isdir(os.path.join(sweep_dir, e))]
     if not envs:
         raise RunDirError(f"{sweep_dir}: no environment folders ({', '.join(TABLE2_ENVS)})")
-    fig, axes = pyplot().subplots(len(envs), 3, figsize=(15, 3.6 * len(envs)), squeeze=False)
+    rows = [table2_panels(os.path.join(sweep_dir, env), env) for env in envs]
+    row_inches = 3.6 + max(legend_inches([groups for _, groups in row]) for row in rows)
+    fig, axes = pyplot().subplots(len(envs), 3, figsize=(15, row_inches * len(envs)), squeeze=False)
     labels = []
-    for row, env in zip(axes, envs, strict=True):
-        for ax, (title, groups) in zip(row, table2_panels(os.path.join(sweep_dir, env), env), strict=True):
+    for row_axes, env, row in zip(axes, envs, rows, strict=True):
+        for ax, (title, groups) in zip(row_axes, row, strict=True):
             labels.append(draw_curves(ax, groups, window))
             ax.set_title(f"{env} {title}", fontsize=9)
             ax.set_ylabel("Reward")

@@ -101,6 +101,42 @@ def test_settings_with_the_same_label_keep_their_own_curves(tmp_path):
     assert len(labels[0]) == 2
 
 
+def drawn_figure(monkeypatch, plot, *args):
+    """Call ``plot(*args)`` and return the figure it would have saved, drawn, instead of writing it."""
+    saved = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, out: saved.append(fig))
+    plot(*args)
+    (fig,) = saved
+    fig.canvas.draw()
+    return fig
+
+
+def assert_legends_clear_the_panels(fig):
+    """Each panel's legend lies under its x label, inside the figure, and off every panel."""
+    renderer = fig.canvas.get_renderer()
+    figure_box = fig.bbox
+    for ax in fig.axes:
+        legend = ax.get_legend().get_window_extent(renderer)
+        assert legend.y1 <= ax.xaxis.label.get_window_extent(renderer).y0
+        assert figure_box.x0 <= legend.x0 and legend.x1 <= figure_box.x1
+        assert figure_box.y0 <= legend.y0 and legend.y1 <= figure_box.y1
+        assert not any(legend.overlaps(other.get_window_extent(renderer)) for other in fig.axes)
+
+
+def test_legends_never_cover_a_curve(tmp_path, monkeypatch):
+    dirs = [synthetic_seeds(tmp_path, f"lr{i}", 1, i, buffer=0, sample=0, lr=1e-4 * i)[0] for i in range(1, 10)]
+    dirs += synthetic_seeds(tmp_path, "hop", 2, 900, env="Hopper-v5", buffer=0, sample=0)
+    fig = drawn_figure(monkeypatch, plots.plot_runs, dirs, "fig.png")
+    assert [len(ax.get_legend().get_texts()) for ax in fig.axes] == [9, 1]
+    assert fig.axes[1].get_legend().get_texts()[0].get_text() == "Hopper-v5: Baseline (2 seeds)"
+    assert fig.axes[0].get_legend().get_texts()[0].get_text() == "CartPole-v1: Baseline, lr 0.0001 (1 seed)"
+    assert_legends_clear_the_panels(fig)
+    env_dir = tmp_path / "sweep" / "Hopper-v5"
+    for b in (0, 2, 5, 10):
+        synthetic_seeds(env_dir, f"b{b}", 1, 900 + b, env="Hopper-v5", buffer=b, sample=min(b, 2))
+    assert_legends_clear_the_panels(drawn_figure(monkeypatch, plots.plot_table2, str(tmp_path / "sweep"), "t2.png"))
+
+
 def test_same_label_runs_of_an_older_version_without_a_field_still_plot(tmp_path):
     dirs = synthetic_seeds(tmp_path, "new", 1, 10, buffer=0, sample=0)
     old = synthetic_seeds(tmp_path, "old", 1, 20, buffer=0, sample=0)[0]

@@ -156,8 +156,9 @@ def curve(run_dirs: list[str], window: int, points: int = 200) -> tuple[np.ndarr
     return x, np.nanmean(ys, axis=0), np.nanstd(ys, axis=0)
 
 
-# Height the legend under a panel takes per curve, in inches (LEGEND_FONTSIZE points and line spacing).
 LEGEND_FONTSIZE = 7
+# Figure height the legend under a panel needs: its frame and padding, then one line per curve (inches).
+LEGEND_FRAME_INCHES = 0.3
 LEGEND_INCHES_PER_CURVE = 0.15
 
 
@@ -180,7 +181,7 @@ def draw_curves(ax, groups: dict[str, list[str]], window: int) -> list[str]:
 
 def legend_inches(panels: list[dict[str, list[str]]]) -> float:
     """Figure height to add for the tallest legend among ``panels`` (one dict of groups per panel)."""
-    return 0.3 + LEGEND_INCHES_PER_CURVE * max(len(groups) for groups in panels)
+    return LEGEND_FRAME_INCHES + LEGEND_INCHES_PER_CURVE * max(len(groups) for groups in panels)
 
 
 def save_figure(fig, out: str) -> None:

@@ -157,6 +157,8 @@ def curve(run_dirs: list[str], window: int, points: int = 200) -> tuple[np.ndarr
 
 
 LEGEND_FONTSIZE = 7
+# How far under the axes the legend starts: below the tick labels, the x label and its offset text (points).
+LEGEND_OFFSET_POINTS = 40
 # Figure height the legend under a panel needs: its frame and padding, then one line per curve (inches).
 LEGEND_FRAME_INCHES = 0.3
 LEGEND_INCHES_PER_CURVE = 0.15
@@ -174,7 +176,7 @@ def draw_curves(ax, groups: dict[str, list[str]], window: int) -> list[str]:
         (line,) = ax.plot(x, mean, label=f"{name} ({len(dirs)} seed{'s' * (len(dirs) > 1)})")
         ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     ax.set_xlabel("Steps")
-    below_x_label = ax.transAxes + ScaledTranslation(0, -40 / 72, ax.figure.dpi_scale_trans)  # 40 points down
+    below_x_label = ax.transAxes + ScaledTranslation(0, -LEGEND_OFFSET_POINTS / 72, ax.figure.dpi_scale_trans)
     ax.legend(fontsize=LEGEND_FONTSIZE, loc="upper center", bbox_to_anchor=(0.5, 0), bbox_transform=below_x_label)
     return list(groups)
 

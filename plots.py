@@ -9,7 +9,9 @@ thread order) and take the running mean over the last ``window`` episodes.
     python plots.py --table2 runs/table2 -o table2.png      # the grid of Table II from a sweep.py --table2
 
 Runs that differ only in their seed form one curve: the mean over seeds with a band of one standard
-deviation. Only ``monitor.csv`` and ``config.json`` are read, so runs made elsewhere plot too.
+deviation, up to where the shortest seed ends (at a constant learning rate ``--total-steps`` is only a
+run's length, so seeds resumed to different lengths stay one curve). Only ``monitor.csv`` and
+``config.json`` are read, so runs made elsewhere plot too.
 """
 
 from __future__ import annotations
@@ -113,8 +115,25 @@ def label(config: dict) -> str:
 NOT_A_SETTING = ("seed", "logdir", "save", "load", "quiet", "overwrite", "resume", "log_interval", "save_interval")
 
 
+def setting(config: dict) -> tuple:
+    """The fields of ``config`` that change what a run learns, as sorted (name, value) pairs.
+
+    ``total_steps`` counts only where the learning rate decays over it (``--lr-schedule linear``); at a
+    constant rate it is the run's length, so seeds resumed to different lengths stay one curve.
+    """
+    length_only = config.get("lr_schedule", "constant") == "constant"
+    ignored = (*NOT_A_SETTING, "total_steps") if length_only else NOT_A_SETTING
+    return tuple(sorted((k, str(v)) for k, v in config.items() if k not in ignored))
+
+
+def names_field(setting_pairs: dict, field: str) -> bool:
+    """Whether a legend names ``field`` of a setting: a field it lacks is 'unset' (a run of an older
+    version), except ``total_steps``, which ``setting`` leaves out at a constant learning rate."""
+    return field in setting_pairs or field != "total_steps"
+
+
 def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:
-    """Run directories grouped by their config without seed, logdir and output paths; keyed by label.
+    """Run directories grouped by their ``setting``, without seed, logdir and output paths; keyed by label.
 
     Groups whose paper label is the same (two baselines with different learning rates, say) get the
     settings in which they differ appended, so that no curve hides another.
@@ -123,7 +142,7 @@ def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:
     names: dict[tuple, str] = {}
     for d in run_dirs:
         config = read_config(d)
-        key = tuple(sorted((k, str(v)) for k, v in config.items() if k not in NOT_A_SETTING))
+        key = setting(config)
         groups.setdefault(key, []).append(d)
         names[key] = f"{config['env']}: {label(config)}"
     keys_by_name: dict[str, list[tuple]] = {}
@@ -132,10 +151,11 @@ def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:
     for keys in keys_by_name.values():
         settings = [dict(key) for key in keys]
         fields = {field for s in settings for field in s}  # runs of older versions may lack a field
-        differing = sorted(f for f in fields if len({s.get(f) for s in settings}) > 1)
+        differing = sorted(f for f in fields if len({s.get(f, "unset") for s in settings if names_field(s, f)}) > 1)
         for key, s in zip(keys, settings, strict=True):
-            if differing:
-                names[key] += ", " + ", ".join(f"{f} {s.get(f, 'unset')}" for f in differing)
+            shown = [f for f in differing if names_field(s, f)]
+            if shown:
+                names[key] += ", " + ", ".join(f"{f} {s.get(f, 'unset')}" for f in shown)
     return {names[k]: v for k, v in groups.items()}
 
 

@@ -101,6 +101,25 @@ def test_settings_with_the_same_label_keep_their_own_curves(tmp_path):
     assert len(labels[0]) == 2
 
 
+def test_run_length_splits_a_setting_only_under_a_decaying_lr(tmp_path):
+    dirs = synthetic_seeds(tmp_path, "const", 1, 10, buffer=0, sample=0, total_steps=1000)
+    dirs += synthetic_seeds(tmp_path, "const-resumed", 1, 12, buffer=0, sample=0, total_steps=3000)
+    assert list(plots.group_runs(dirs).values()) == [dirs]  # a constant lr: the same setting, run longer
+    decayed = [
+        synthetic_seeds(tmp_path, f"linear{n}", 1, 10, buffer=0, sample=0, lr_schedule="linear", total_steps=n)[0]
+        for n in (1000, 3000)
+    ]
+    assert sorted(plots.group_runs(decayed)) == [
+        "CartPole-v1: Baseline, total_steps 1000",
+        "CartPole-v1: Baseline, total_steps 3000",
+    ]
+    assert sorted(plots.group_runs(dirs + decayed)) == [  # the constant curve is not labelled with a length
+        "CartPole-v1: Baseline, lr_schedule constant",
+        "CartPole-v1: Baseline, lr_schedule linear, total_steps 1000",
+        "CartPole-v1: Baseline, lr_schedule linear, total_steps 3000",
+    ]
+
+
 def drawn_figure(monkeypatch, plot, *args):
     """Call ``plot(*args)`` and return the figure it would have saved, drawn, instead of writing it."""
     saved = []

@@ -489,7 +489,9 @@ class RunLog:
             self.monitor.flush()
 
     def row(self, row: dict) -> None:
-        self.progress.write(",".join(f"{row[k]:.6g}" for k in PROGRESS_FIELDS) + "\n")
+        """One progress.csv row: the counters (step, updates) in full, the statistics to 6 digits."""
+        cells = (str(v) if isinstance(v, int) else f"{v:.6g}" for v in (row[k] for k in PROGRESS_FIELDS))
+        self.progress.write(",".join(cells) + "\n")
         self.progress.flush()
 
     def close(self) -> None:
@@ -503,6 +505,7 @@ def keep_rows_until(path: str, header_lines: int, column: str, last_step: int) -
         with open(path) as f:
             lines = f.read().splitlines()
         col = lines[header_lines - 1].split(",").index(column)
+        # float(): progress.csv files of earlier versions wrote steps of a million and more as 1.2e+06
         kept = lines[:header_lines] + [x for x in lines[header_lines:] if int(float(x.split(",")[col])) <= last_step]
     except (OSError, ValueError, IndexError) as e:
         raise InputError(f"cannot resume: {path} is missing or malformed ({type(e).__name__}: {e})") from None

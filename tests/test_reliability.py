@@ -119,6 +119,16 @@ def test_overwrite_replaces_a_run(finished_run, tmp_path):
     assert rows[-1].startswith("800,") and len(rows) == 2  # header and the final row, nothing of the old run
 
 
+def test_progress_rows_keep_step_counts_past_a_million_exact(tmp_path):
+    config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
+    log = a2cer.RunLog(config, {})
+    stats = dict.fromkeys(a2cer.PROGRESS_FIELDS, 0.1234567)
+    log.row({**stats, "step": 12_345_678, "updates": 1_234_567})
+    log.close()
+    (row,) = read_csv(tmp_path / "run" / "progress.csv", 1)
+    assert row[:3] == ["12345678", "1234567", "0.123457"]  # counters in full, statistics to 6 digits
+
+
 def read_csv(path, header_lines):
     lines = path.read_text().splitlines()
     return [line.split(",") for line in lines[header_lines:]]
@@ -126,7 +136,7 @@ def read_csv(path, header_lines):
 
 def check_logs_complete(logdir, total, log_interval, nenvs):
     """progress.csv has exactly one row per log interval; monitor.csv no duplicated or impossible rows."""
-    steps = [int(float(r[0])) for r in read_csv(logdir / "progress.csv", 1)]
+    steps = [int(r[0]) for r in read_csv(logdir / "progress.csv", 1)]
     per_row = log_interval * 40
     assert steps == list(range(per_row, total + 1, per_row))
     monitor = read_csv(logdir / "monitor.csv", 2)

@@ -115,21 +115,25 @@ def label(config: dict) -> str:
 NOT_A_SETTING = ("seed", "logdir", "save", "load", "quiet", "overwrite", "resume", "log_interval", "save_interval")
 
 
-def setting(config: dict) -> tuple:
-    """The fields of ``config`` that change what a run learns, as sorted (name, value) pairs.
+def not_a_setting(config: dict) -> tuple[str, ...]:
+    """The fields of ``config`` that do not change what a run learns: NOT_A_SETTING, and ``total_steps``
+    unless the learning rate decays over it (``--lr-schedule linear``); at a constant rate it is only the
+    run's length, so seeds resumed to different lengths stay one curve."""
+    if config.get("lr_schedule", "constant") == "constant":
+        return (*NOT_A_SETTING, "total_steps")
+    return NOT_A_SETTING
 
-    ``total_steps`` counts only where the learning rate decays over it (``--lr-schedule linear``); at a
-    constant rate it is the run's length, so seeds resumed to different lengths stay one curve.
-    """
-    length_only = config.get("lr_schedule", "constant") == "constant"
-    ignored = (*NOT_A_SETTING, "total_steps") if length_only else NOT_A_SETTING
+
+def setting(config: dict) -> tuple:
+    """The fields of ``config`` that change what a run learns, as sorted (name, value) pairs."""
+    ignored = not_a_setting(config)
     return tuple(sorted((k, str(v)) for k, v in config.items() if k not in ignored))
 
 
 def names_field(setting_pairs: dict, field: str) -> bool:
     """Whether a legend names ``field`` of a setting: a field it lacks is 'unset' (a run of an older
-    version), except ``total_steps``, which ``setting`` leaves out at a constant learning rate."""
-    return field in setting_pairs or field != "total_steps"
+    version), unless ``not_a_setting`` left it out."""
+    return field in setting_pairs or field not in not_a_setting(setting_pairs)
 
 
 def group_runs(run_dirs: list[str]) -> dict[str, list[str]]:

@@ -81,6 +81,9 @@ class Config:
     """RMSProp learning rate."""
     lr_schedule: Literal["constant", "linear"] = "constant"
     """constant, or linear decay from --lr to 0 over --total-steps (as Stable-Baselines3's lin_ schedules)."""
+    lr_decay_start: int = 0
+    """Env step where the linear schedule starts to decay (constant --lr before it); 0: from the start.
+    At or past --total-steps the lr stays constant, until a --resume with more --total-steps reaches it."""
     gamma: float = 0.99
     """Discount factor."""
     gae_lambda: float = 1.0
@@ -212,7 +215,7 @@ def validate(config: Config) -> None:
     for name in positive:
         if not getattr(config, name) > 0:
             raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
-    for name in ("buffer", "sample", "ent_coef", "vf_coef"):
+    for name in ("buffer", "sample", "ent_coef", "vf_coef", "lr_decay_start"):
         if getattr(config, name) < 0:
             raise InputError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(config, name)}")
     if not 0 <= config.gae_lambda <= 1:
@@ -223,6 +226,8 @@ def validate(config: Config) -> None:
         raise InputError(f"--rms-alpha must be in [0, 1), got {config.rms_alpha}")
     if not config.hidden or min(config.hidden) < 1:
         raise InputError(f"--hidden needs one or more positive sizes, got {config.hidden}")
+    if config.lr_decay_start > 0 and config.lr_schedule != "linear":
+        raise InputError(f"--lr-decay-start {config.lr_decay_start} has nothing to start: add --lr-schedule linear")
     if config.sample > config.buffer:
         raise InputError(
             f"--sample {config.sample} is larger than --buffer {config.buffer}: "
@@ -604,10 +609,17 @@ def minibatch(seg: Trajectories, replay: ReplayBuffer | None, rng: np.random.Gen
 
 
 def learning_rate(config: Config, update: int, n_updates: int) -> float:
-    """--lr for update ``update`` (1-based) of ``n_updates``: constant, or scaled by the fraction left."""
-    if config.lr_schedule == "linear":
-        return config.lr * (1.0 - (update - 1) / n_updates)
-    return config.lr
+    """--lr for update ``update`` (1-based) of ``n_updates``: constant, or scaled by the fraction left
+    of the updates from --lr-decay-start on.
+
+    >>> late = Config(lr=1.0, lr_schedule="linear", nenvs=1, nsteps=1, lr_decay_start=2)
+    >>> [learning_rate(late, u, 4) for u in (1, 2, 3, 4)]
+    [1.0, 1.0, 1.0, 0.5]
+    """
+    start = config.lr_decay_start // (config.nenvs * config.nsteps)  # updates before the decay
+    if config.lr_schedule == "constant" or update - 1 < start:
+        return config.lr
+    return config.lr * (1.0 - (update - 1 - start) / (n_updates - start))
 
 
 def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Trajectories, config: Config) -> dict:

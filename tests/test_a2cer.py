@@ -460,6 +460,16 @@ def test_learning_rate_schedules():
     linear = Config(lr=0.01, lr_schedule="linear")
     lrs = [a2cer.learning_rate(linear, u, 4) for u in range(1, 5)]
     np.testing.assert_allclose(lrs, [0.01, 0.0075, 0.005, 0.0025])
+    # a late decay: constant for the first 40 of 100 env steps (4 updates of 2 envs x 5 steps), then linear
+    late = Config(lr=0.01, lr_schedule="linear", nenvs=2, nsteps=5, lr_decay_start=40)
+    lrs = [a2cer.learning_rate(late, u, 10) for u in range(1, 11)]
+    np.testing.assert_allclose(lrs, [0.01] * 5 + [0.01 * k / 6 for k in (5, 4, 3, 2, 1)])
+    # a start at or past the end keeps the lr constant (a --resume with more --total-steps reaches it)
+    assert {a2cer.learning_rate(dataclasses.replace(late, lr_decay_start=100), u, 10) for u in range(1, 11)} == {0.01}
+    with pytest.raises(a2cer.InputError, match="add --lr-schedule linear"):
+        a2cer.validate(Config(lr_decay_start=40))
+    with pytest.raises(a2cer.InputError, match="--lr-decay-start must be 0 or more"):
+        a2cer.validate(dataclasses.replace(late, lr_decay_start=-1))
 
 
 def test_bench_json_keys():

@@ -9,9 +9,11 @@ Each run is ``a2cer.py <setting> <--flags> --env E --seed S --total-steps N`` in
 one BLAS thread, so that the workers do not fight over cores, and lands in ``OUT/<env>/<setting>__seed<S>``
 (its output in ``stdout.log`` there). A run whose ``summary.json`` says it finished is skipped, so an
 interrupted sweep resumes where it stopped. ``--table2`` runs the settings of the paper's Table II
-(``plots.TABLE2_GRIDS``) for each environment. The summary gives, per setting, how many seeds reached the
-threshold, the median steps to it (the paper's Sec. III-C metric, running mean of the last 100
-episodes) and the median final running mean; it is also written to ``OUT/summary.md``.
+(``plots.TABLE2_GRIDS``) for each environment. The summary gives, per setting, how many seeds end at the
+threshold, the median steps to it over the seeds that reached it (the paper's Sec. III-C metric, running
+mean of the last 100 episodes), the median and worst final running mean, the seeds that collapsed (ended
+below half of their own best running mean) and the median wall time of a run; it is also written to
+``OUT/summary.md``. Run the same command again when the sweep is done to print it.
 
 With ``--ray ADDRESS`` (``pip install -r requirements-ray.txt``) every run is a Ray task on that cluster
 (``--ray local`` starts one on this machine). A task runs in a temporary folder and returns the files of
@@ -147,26 +149,57 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
     return jobs
 
 
+def collapsed(returns: np.ndarray, window: int) -> bool:
+    """A run that ends below half of its own best running mean (for negative returns, below twice it)."""
+    rm = running_mean_full(returns, window)
+    best, final = rm.max(), rm[-1]
+    return bool(final < best / 2 if best > 0 else final < best * 2)
+
+
+def running_mean_full(returns: np.ndarray, window: int) -> np.ndarray:
+    """The running mean from the first full window on (all of it if the run has fewer episodes)."""
+    rm = plots.running_mean(returns, window)
+    return rm[window - 1 :] if len(rm) >= window else rm
+
+
+def wall_seconds(run_dir: str) -> float:
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
+            return float(json.load(f)["seconds"])
+    except (OSError, ValueError, KeyError):
+        return np.nan
+
+
 def summarise(jobs: list[Job], threshold: Callable[[str], float | None], window: int) -> str:
-    """Markdown tables, one per env: per setting, seeds at the threshold, median steps, median final mean."""
+    """Markdown tables, one per env: per setting, the seeds whose final running mean is at the threshold, the
+    seeds that reached it and their median steps to it, the median and worst final running mean, the collapsed
+    seeds (see ``collapsed``) and the median wall time of a run."""
     lines = []
     for env in dict.fromkeys(job.env for job in jobs):
         limit = threshold(env)
         lines += [f"### {env} (threshold {limit})", ""]
-        lines += ["| setting | seeds | reached threshold | median steps to threshold | median final running mean |"]
-        lines += ["|---|---|---|---|---|"]
+        lines += [
+            "| setting | seeds at the threshold at the end | median steps to it (seeds that reached it) "
+            "| median final | worst final | collapsed | median wall s |"
+        ]
+        lines += ["|---|---|---|---|---|---|---|"]
         for setting in dict.fromkeys(job.setting for job in jobs if job.env == env):
-            hits, finals, seeds = [], [], 0
-            for job in jobs:
-                if job.env == env and job.setting == setting:
-                    steps, returns = plots.read_monitor(job.run_dir)
-                    finals.append(plots.running_mean(returns, window)[-1] if len(returns) else np.nan)
-                    hit = plots.steps_to_threshold(steps, returns, limit, window) if limit is not None else None
-                    hits += [hit] if hit is not None else []
-                    seeds += 1
-            reached = f"{len(hits)}/{seeds}" if limit is not None else "-"
-            median_hit = f"{np.median(hits):,.0f}" if hits else "-"
-            lines.append(f"| `{setting}` | {seeds} | {reached} | {median_hit} | {np.median(finals):.1f} |")
+            runs = [job.run_dir for job in jobs if job.env == env and job.setting == setting]
+            hits, finals, collapses = [], [], 0
+            for run_dir in runs:
+                steps, returns = plots.read_monitor(run_dir)
+                finals.append(plots.running_mean(returns, window)[-1] if len(returns) else np.nan)
+                hit = plots.steps_to_threshold(steps, returns, limit, window) if limit is not None else None
+                hits += [hit] if hit is not None else []
+                collapses += collapsed(returns, window) if len(returns) else 0
+            at_end = f"{sum(f >= limit for f in finals)}/{len(runs)}" if limit is not None else "-"
+            median_hit = f"{np.median(hits):,.0f} ({len(hits)} reached)" if hits else "- (0 reached)"
+            median_hit = median_hit if limit is not None else "-"
+            wall = np.median([wall_seconds(r) for r in runs])
+            lines.append(
+                f"| `{setting}` | {at_end} | {median_hit} | {np.median(finals):.1f} | {np.min(finals):.1f} "
+                f"| {collapses}/{len(runs)} | {wall:.0f} |"
+            )
         lines.append("")
     return "\n".join(lines)
 
@@ -224,8 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.threshold if args.threshold is not None else plots.TABLE2_ENVS.get(env, (None, None, None))[2]
 
     table = summarise(all_jobs, threshold, args.window)
-    with open(os.path.join(args.out, "summary.md"), "w") as f:
-        f.write(table)
+    store(args.out, {"summary.md": table.encode()})
     print(table)
     return 0
 

@@ -266,7 +266,7 @@ def layout(root):
 def test_sweep_runs_then_resumes_without_rerunning(tmp_path, capsys):
     rc, out = run_sweep(tmp_path / "s", capsys)
     assert rc == 0 and "2 runs to do (0 already finished)" in out
-    assert "| `--buffer 2 --sample 1` | 1 |" in out
+    assert re.search(r"\| `--buffer 2 --sample 1` \| [01]/1 \| ", out)
     run = tmp_path / "s" / "CartPole-v1" / "buffer_2_sample_1__seed1"
     config = json.loads((run / "config.json").read_text())["config"]
     assert config["logdir"] == str(run) and config["buffer"] == 2 and config["total_steps"] == 600
@@ -277,6 +277,34 @@ def test_sweep_runs_then_resumes_without_rerunning(tmp_path, capsys):
     assert {p: os.path.getmtime(tmp_path / "s" / p) for p in layout(tmp_path / "s") if p != "summary.md"} == {
         p: t for p, t in before.items() if p != "summary.md"
     }
+
+
+def test_sweep_summary_counts_seeds_at_the_end_collapses_and_wall_time(tmp_path):
+    """Seed 1 climbs to 100 and stays; seed 2 reaches 100 later, then falls to 20 (collapsed); window 10."""
+    climbs = [10.0] * 10 + [100.0] * 30
+    falls = [10.0] * 20 + [100.0] * 10 + [20.0] * 10
+    jobs = []
+    for seed, returns, seconds in ((1, climbs, 30.0), (2, falls, 50.0)):
+        run = fake_run(tmp_path / f"s{seed}", [(r, 10, 0.0, 0, 10 * (i + 1)) for i, r in enumerate(returns)])
+        with open(os.path.join(run, "summary.json"), "w") as f:
+            json.dump({"seconds": seconds}, f)
+        jobs.append(sweep.Job("CartPole-v1", "--buffer 0", seed, [], run))
+    # seed 1 reaches a full-window mean >= 50 at episode 15 (step 150), seed 2 at episode 25 (step 250)
+    row = "| `--buffer 0` | 1/2 | 200 (2 reached) | 60.0 | 20.0 | 1/2 | 40 |"
+    assert row in sweep.summarise(jobs, lambda env: 50.0, window=10).splitlines()
+    assert (
+        sweep.summarise(jobs, lambda env: None, window=10).splitlines()[4]
+        == "| `--buffer 0` | - | - | 60.0 | 20.0 | 1/2 | 40 |"
+    )
+
+
+def test_collapse_is_half_the_best_or_twice_a_negative_best():
+    window = 2
+    assert sweep.collapsed(np.array([100.0, 100.0, 40.0, 40.0]), window)
+    assert not sweep.collapsed(np.array([100.0, 100.0, 60.0, 60.0]), window)
+    assert sweep.collapsed(np.array([-100.0, -100.0, -210.0, -210.0]), window)
+    assert not sweep.collapsed(np.array([-100.0, -100.0, -190.0, -190.0]), window)
+    assert not sweep.collapsed(np.array([500.0, 1.0, 1.0, 1.0]), 4)  # a lucky first episode is not a best
 
 
 def test_sweep_names_keep_signs():

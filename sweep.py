@@ -7,13 +7,14 @@
 
 Each run is ``a2cer.py <setting> <--flags> --env E --seed S --total-steps N`` in a process of its own with
 one BLAS thread, so that the workers do not fight over cores, and lands in ``OUT/<env>/<setting>__seed<S>``
-(its output in ``stdout.log`` there). A run whose ``summary.json`` says it finished is skipped, so an
-interrupted sweep resumes where it stopped. ``--table2`` runs the settings of the paper's Table II
-(``plots.TABLE2_GRIDS``) for each environment. The summary gives, per setting, how many seeds end at the
-threshold, the median steps to it over the seeds that reached it (the paper's Sec. III-C metric, running
-mean of the last 100 episodes), the median and worst final running mean, the seeds that collapsed (ended
-below half of their own best running mean) and the median wall time of a run; it is also written to
-``OUT/summary.md``. Run the same command again when the sweep is done to print it.
+(its output in ``stdout.log`` there). A run whose ``summary.json`` says it finished its steps is skipped;
+a local run stopped before its end, or asked for more steps, goes on from its last checkpoint (``a2cer.py
+--resume``), so an interrupted sweep resumes where it stopped, long runs included. ``--table2`` runs the
+settings of the paper's Table II (``plots.TABLE2_GRIDS``) for each environment. The summary gives, per
+setting, how many seeds end at the threshold, the median steps to it over the seeds that reached it (the
+paper's Sec. III-C metric, running mean of the last 100 episodes), the median and worst final running mean,
+the seeds that collapsed (ended below half of their own best running mean) and the median wall time of a
+run; it is also written to ``OUT/summary.md``. Run the same command again when the sweep is done to print it.
 
 With ``--ray ADDRESS`` (``pip install -r requirements-ray.txt``) every run is a Ray task on that cluster
 (``--ray local`` starts one on this machine). A task runs in a temporary folder and returns the files of
@@ -59,12 +60,21 @@ def run_name(setting: str) -> str:
     return name or "defaults"
 
 
-def finished(run_dir: str) -> bool:
+def total_steps(job: Job) -> str:
+    return job.flags[job.flags.index("--total-steps") + 1]
+
+
+def finished(job: Job) -> bool:
+    """The run has a summary of a run that was not stopped, with at least the steps the sweep asks for."""
     try:
-        with open(os.path.join(run_dir, "summary.json")) as f:
-            return not json.load(f)["interrupted"]
+        with open(os.path.join(job.run_dir, "summary.json")) as f:
+            summary = json.load(f)
+        return not summary["interrupted"] and summary["steps"] >= int(total_steps(job))
     except (OSError, ValueError, KeyError):
         return False
+
+
+ONE_BLAS_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def run_job(flags: list[str], code_dir: str | None = None) -> tuple[int, dict[str, bytes]]:
@@ -73,17 +83,33 @@ def run_job(flags: list[str], code_dir: str | None = None) -> tuple[int, dict[st
     ``code_dir`` holds a2cer.py; None means the current folder (a Ray task's working_dir).
     """
     script = os.path.join(code_dir or os.getcwd(), "a2cer.py")
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with tempfile.TemporaryDirectory(prefix="a2cer-sweep-") as tmp:
         logdir = os.path.join(tmp, "run")
         cmd = [sys.executable, script, *flags, "--logdir", logdir, "--save", os.path.join(logdir, "model.npz")]
-        out = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+        out = subprocess.run(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, **ONE_BLAS_THREAD}
+        )
         files = {"stdout.log": out.stdout}
         if os.path.isdir(logdir):
             for name in os.listdir(logdir):
                 with open(os.path.join(logdir, name), "rb") as f:
                     files[name] = f.read()
         return out.returncode, files
+
+
+def run_in_place(job: Job) -> tuple[int, dict[str, bytes]]:
+    """One local run written straight into ``job.run_dir``, with one BLAS thread; its output is appended to
+    stdout.log there. A run stopped before its end (it has a checkpoint, no finished summary) is resumed from
+    it, so a long run keeps its progress across an interrupted sweep. -> (exit code, no files to store)."""
+    if os.path.isfile(os.path.join(job.run_dir, "model.npz")):
+        flags = ["--resume", job.run_dir, "--total-steps", total_steps(job), "--quiet"]
+    else:  # new, or stopped before its first checkpoint: nothing of it can be kept
+        flags = [*job.flags, "--logdir", job.run_dir, "--overwrite"]
+    os.makedirs(job.run_dir, exist_ok=True)
+    with open(os.path.join(job.run_dir, "stdout.log"), "ab") as log:
+        cmd = [sys.executable, os.path.join(HERE, "a2cer.py"), *flags]
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **ONE_BLAS_THREAD}).returncode
+    return rc, {}
 
 
 def store(run_dir: str, files: dict[str, bytes]) -> None:
@@ -111,7 +137,7 @@ def with_real_paths(files: dict[str, bytes], run_dir: str) -> dict[str, bytes]:
 
 def run_local(jobs: list[Job], workers: int) -> Iterator[tuple[Job, int, dict[str, bytes]]]:
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(run_job, job.flags, HERE): job for job in jobs}
+        futures = {pool.submit(run_in_place, job): job for job in jobs}
         for future in as_completed(futures):
             yield (futures[future], *future.result())
 
@@ -237,7 +263,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     all_jobs = make_jobs(args)
-    jobs = [job for job in all_jobs if not finished(job.run_dir)]
+    jobs = [job for job in all_jobs if not finished(job)]
     print(f"{len(jobs)} runs to do ({len(all_jobs) - len(jobs)} already finished)", flush=True)
     runs = run_ray(jobs, args.ray) if args.ray else run_local(jobs, args.workers)
     t0, failed = time.time(), []

@@ -279,6 +279,27 @@ def test_sweep_runs_then_resumes_without_rerunning(tmp_path, capsys):
     }
 
 
+def test_a_sweep_asked_for_more_steps_goes_on_from_the_checkpoints_and_restarts_runs_without_one(tmp_path, capsys):
+    rc, _ = run_sweep(tmp_path / "s", capsys)
+    assert rc == 0
+    base = tmp_path / "s" / "CartPole-v1"
+    monitor = base / "buffer_0__seed1" / "monitor.csv"
+    lines = monitor.read_text().splitlines(keepends=True)
+    first = "".join([*lines[:2], re.sub(r"^([^,]*,[^,]*),[^,]*", r"\1,999.999", lines[2]), *lines[3:]])
+    monitor.write_text(first)  # a mark in the first episode's wall time: a new run would not write it
+    (base / "buffer_2_sample_1__seed1" / "model.npz").unlink()  # stopped before its first checkpoint
+    stale = (base / "buffer_2_sample_1__seed1" / "monitor.csv").read_text()
+    rc, out = run_sweep(tmp_path / "s", capsys, "--total-steps", "1200")
+    assert rc == 0 and "2 runs to do (0 already finished)" in out
+    for run in ("buffer_0__seed1", "buffer_2_sample_1__seed1"):
+        assert json.loads((base / run / "summary.json").read_text())["steps"] == 1200
+    resumed = monitor.read_text()
+    assert resumed.startswith(first) and len(resumed) > len(first)  # the first 600 steps' rows kept, 600 more
+    restarted = monitor_without_times(base / "buffer_2_sample_1__seed1")
+    assert restarted[0] == [x for i, x in enumerate(stale.splitlines()[2].split(",")) if i != 2]  # from step 0
+    assert restarted != [[x for i, x in enumerate(line.split(",")) if i != 2] for line in stale.splitlines()[2:]]
+
+
 def test_sweep_summary_counts_seeds_at_the_end_collapses_and_wall_time(tmp_path):
     """Seed 1 climbs to 100 and stays; seed 2 reaches 100 later, then falls to 20 (collapsed); window 10."""
     climbs = [10.0] * 10 + [100.0] * 30

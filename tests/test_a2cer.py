@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_reliability import cli as run_cli  # running a2cer.py as a user does
 
 import a2cer
 import cli
@@ -420,12 +421,7 @@ def test_cli_run_writes_the_four_outputs_and_eval_reads_them(tmp_path):
     phases = summary["seconds_by_phase"]
     assert list(phases) == list(a2cer.PHASES) and all(v > 0 for v in phases.values())
     assert sum(phases.values()) <= summary["seconds"]
-    ev = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "a2cer.py"), "--load", str(logdir / "model.npz"), "--eval", "3"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    ev = run_cli("--load", str(logdir / "model.npz"), "--eval", "3")
     assert ev.returncode == 0, ev.stderr
     assert "over 3 episodes" in ev.stdout
 
@@ -462,11 +458,6 @@ def test_mujoco_smoke(tmp_path):
     assert config["norm_obs"] is True  # on by default for MuJoCo
     extra = model_arrays(summary["model"])
     assert extra["obs_rms/mean"].shape == (4,) and np.abs(extra["obs_rms/mean"]).sum() > 0
-
-
-def run_cli(*args, cwd=None):
-    cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
 @pytest.mark.parametrize(

@@ -2,6 +2,7 @@
 
     python bench.py                       # CartPole-v1, Hopper-v5, PongNoFrameskip-v4; 16 envs x 5 steps
     python bench.py --env CartPole-v1 --json
+    python bench.py --cnn                 # the Atari CNN layer by layer against np.matmul
 
 For each env it measures (1) the raw steps/s of the same vector env the trainer uses (in worker
 processes where training uses them: Atari), stepped with random actions; (2) training steps/s of A2C
@@ -13,6 +14,11 @@ not installed. The three speeds are measured in turn within each repeat (so a no
 alike) and each figure is the median over the repeats, after a warm-up. Training is
 ``a2cer.train``'s own loop body, ``a2cer.update_once``, without the file output; the time per phase
 is the one it records in every run's summary.json.
+
+``--cnn`` times the Nature CNN of the Atari runs (float32, as trained) layer by layer, forward and
+backward, at the acting batch (16 observations) and the learning batch (16 x 5), against ``np.matmul``
+alone on the matrices of the same shapes: each layer's GFLOP/s beside the matrix product's, the limit it
+can approach on this machine, and the time outside the products (im2col copies, col2im, bias, ReLU).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import time
 import numpy as np
 
 import envs
+import nets
 from envs import Envs, is_atari
 
 ATARI_FRAME_SKIP = 4  # emulator frames per agent step (envs.atari_wrappers)
@@ -113,6 +120,76 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
     return result
 
 
+def seconds_per_call(fn, seconds: float) -> float:
+    calls, t0 = 0, time.perf_counter()
+    while calls < 3 or time.perf_counter() - t0 < seconds:
+        fn()
+        calls += 1
+    return (time.perf_counter() - t0) / calls
+
+
+def matmul_shapes(layer, x: np.ndarray) -> tuple[tuple[int, int, int], ...]:
+    """(M, K, N) of each matrix product of ``layer``'s forward, then of its backward, for input x."""
+    if isinstance(layer, nets.Conv2d):
+        k, c, f = layer.k, x.shape[3], layer.params["W"].shape[3]
+        h, w = (x.shape[1] - k) // layer.stride + 1, (x.shape[2] - k) // layer.stride + 1
+        m, kk = x.shape[0] * h * w, k * k * c
+    elif isinstance(layer, nets.Linear):
+        m, (kk, f) = x.shape[0], layer.params["W"].shape
+    else:
+        return (), ()
+    backward = ((kk, m, f), (m, f, kk)) if layer.input_grad else ((kk, m, f),)  # dW = X^T dout, dx = dout W^T
+    return ((m, kk, f),), backward
+
+
+def bench_cnn(batch: int, repeats: int, seconds: float) -> list[dict]:
+    """Per layer of the Atari CNN at ``batch``: forward and backward seconds and GFLOP/s, and the same for
+    np.matmul alone on that layer's matrix shapes (measured in turn, median over ``repeats``)."""
+    rng = np.random.default_rng(0)
+    trunk = nets.cnn((84, 84, 4), rng, dtype=np.float32)
+    x = rng.uniform(0, 1, (batch, 84, 84, 4)).astype(np.float32)
+    rows = []
+    for i, layer in enumerate(trunk.layers):
+        out = layer.forward(x)
+        dout = rng.standard_normal(out.shape).astype(np.float32)
+        shapes = matmul_shapes(layer, x)
+        mats = [[(rng.standard_normal((m, k), dtype=np.float32), rng.standard_normal((k, n), dtype=np.float32))
+                 for m, k, n in part] for part in shapes]  # fmt: skip
+        times = {"forward": [], "backward": [], "forward matmul": [], "backward matmul": []}
+        for _ in range(repeats):
+            times["forward"].append(seconds_per_call(lambda: layer.forward(x), seconds))  # noqa: B023
+            times["backward"].append(seconds_per_call(lambda: layer.backward(dout), seconds))  # noqa: B023
+            for part, name in zip(mats, ("forward matmul", "backward matmul"), strict=True):
+                if part:  # ReLU and Flatten have no product
+                    times[name].append(seconds_per_call(lambda: [a @ b for a, b in part], seconds))  # noqa: B023
+        flops = [sum(2 * m * k * n for m, k, n in part) for part in shapes] or [0, 0]
+        row = {"layer": f"{i} {type(layer).__name__}", "input": list(x.shape)}
+        for name, t in times.items():
+            row[f"{name} ms"] = float(np.median(t) * 1e3) if t else None
+        row["forward gflops"], row["backward gflops"] = flops
+        rows.append(row)
+        x = out
+    return rows
+
+
+def print_cnn(batch: int, rows: list[dict]) -> None:
+    print(f"Nature CNN, batch {batch}, float32: ms per call (GFLOP/s)")
+    print(f"{'layer':<12}{'forward':>18}{'np.matmul':>18}{'backward':>18}{'np.matmul':>18}")
+    total = dict.fromkeys(("forward ms", "forward matmul ms", "backward ms", "backward matmul ms"), 0.0)
+    for r in rows:
+        cells = []
+        for name in total:
+            ms, gflop = r[name], r[name.split()[0] + " gflops"] / 1e9
+            total[name] += ms or 0.0
+            cells.append("-" if ms is None else f"{ms:.3f} ({gflop / ms * 1e3:.1f})" if gflop else f"{ms:.3f}")
+        print(f"{r['layer']:<12}" + "".join(f"{c:>18}" for c in cells))
+    print(f"{'total':<12}" + "".join(f"{v:>18.3f}" for v in total.values()))
+    for part in ("forward", "backward"):
+        share = total[f"{part} matmul ms"] / total[f"{part} ms"]
+        print(f"{part}: {share:.0%} of the time in the matrix products, {1 - share:.0%} outside them")
+    print()
+
+
 def print_table(results: list[dict]) -> None:
     print(f"{'env':<20}{'raw steps/s':>12}{'A2C':>10}{'ratio':>7}{'replay':>10}{'ratio':>7}{'peak MB':>9}{'growth':>8}")
     for r in results:
@@ -139,7 +216,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="repeats; each figure is their median")
     parser.add_argument("--seconds", type=float, default=1.5, help="seconds of each measurement")
     parser.add_argument("--json", action="store_true", help="print one JSON object per env instead of a table")
+    parser.add_argument("--cnn", action="store_true", help="time the Atari CNN layer by layer against np.matmul")
     args = parser.parse_args(argv)
+    if args.cnn:
+        for batch in (16, 16 * 5):  # acting, learning (16 envs x 5 steps)
+            rows = bench_cnn(batch, args.repeats, args.seconds / 5)
+            if args.json:
+                print(json.dumps({"batch": batch, "layers": rows}), flush=True)
+            else:
+                print_cnn(batch, rows)
+        return 0
     results = []
     for env_id in args.env:
         try:

@@ -623,6 +623,32 @@ def test_bench_json_keys():
     assert parts["replay sampling"] > 0 and result["a2c_breakdown"]["env stepping"] > 0
 
 
+def test_bench_cnn_counts_the_products_the_layers_compute():
+    """bench.py --cnn's GFLOP/s rest on matmul_shapes: they must be the shapes of the arrays each layer multiplies."""
+    import bench
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 1, (3, 84, 84, 4)).astype(np.float32)
+    products = 0
+    for layer in nets.cnn((84, 84, 4), rng, dtype=np.float32).layers:
+        forward, backward = bench.matmul_shapes(layer, x)
+        out = layer.forward(x)
+        if isinstance(layer, nets.Conv2d):
+            assert forward == ((*layer.cols.shape, out.shape[3]),)
+        if isinstance(layer, (nets.Conv2d, nets.Linear)):
+            products += 1
+            m, k, n = forward[0]
+            assert m * n == out.size and k * n == layer.params["W"].size
+            assert backward[0] == (k, m, n) and len(backward) == (2 if layer.input_grad else 1)
+            assert (layer.backward(np.ones_like(out)) is None) == (not layer.input_grad)
+        x = out
+    assert products == 4  # three convolutions and the dense 512
+    rows = bench.bench_cnn(batch=2, repeats=1, seconds=0.0)
+    assert [r["layer"].split()[1] for r in rows][:2] == ["Conv2d", "ReLU"] and len(rows) == 9
+    assert all(r["forward ms"] > 0 and r["backward ms"] > 0 for r in rows)
+    assert rows[0]["forward gflops"] == 2 * 2 * 20 * 20 * 8 * 8 * 4 * 32 and rows[1]["forward matmul ms"] is None
+
+
 def test_eval_records_an_animated_gif(tmp_path):
     summary = a2cer.train(short_config(tmp_path, "run", total_steps=800))
     gif = tmp_path / "policy.gif"

@@ -14,7 +14,8 @@ settings of the paper's Table II (``plots.TABLE2_GRIDS``) for each environment. 
 setting, how many seeds end at the threshold, the median steps to it over the seeds that reached it (the
 paper's Sec. III-C metric, running mean of the last 100 episodes), the median and worst final running mean,
 the seeds that collapsed (ended below half of their own best running mean) and the median wall time of a
-run; it is also written to ``OUT/summary.md``. Run the same command again when the sweep is done to print it.
+run; it is also written to ``OUT/summary.md``. The same command with ``--summary`` prints it for the runs
+finished so far and runs nothing (a look at a sweep in progress).
 
 With ``--ray ADDRESS`` (``pip install -r requirements-ray.txt``) every run is a Ray task on that cluster
 (``--ray local`` starts one on this machine). A task runs in a temporary folder and returns the files of
@@ -248,8 +249,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--threshold", type=float, help="running-mean return that counts as solved")
     parser.add_argument("--window", type=int, default=100, help="running-mean window in episodes")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="local runs at once")
+    parser.add_argument(
+        "--summary", action="store_true", help="print the summary of the runs finished so far and run nothing"
+    )
     parser.add_argument("--ray", metavar="ADDRESS", help="run on the Ray cluster at ADDRESS ('local': start one)")
     args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error(f"--workers must be at least 1, got {args.workers}")
     if args.table2:
         unknown = sorted(set(args.envs or []) - set(plots.TABLE2_ENVS))
         if unknown or args.setting:
@@ -260,11 +266,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+def threshold(args: argparse.Namespace) -> Callable[[str], float | None]:
+    """env -> the running mean that counts as solved: --threshold, else the env's in plots.TABLE2_ENVS."""
+    return lambda env: args.threshold if args.threshold is not None else plots.TABLE2_ENVS.get(env, (0, 0, None))[2]
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     all_jobs = make_jobs(args)
     jobs = [job for job in all_jobs if not finished(job)]
     print(f"{len(jobs)} runs to do ({len(all_jobs) - len(jobs)} already finished)", flush=True)
+    if args.summary:  # a look at a sweep in progress: the finished runs only, summary.md left as it is
+        print(summarise([job for job in all_jobs if job not in jobs], threshold(args), args.window))
+        return 0
     runs = run_ray(jobs, args.ray) if args.ray else run_local(jobs, args.workers)
     t0, failed = time.time(), []
     for i, (job, rc, files) in enumerate(runs, 1):
@@ -279,10 +293,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sweep.py: {len(failed)} runs failed: {failed}", file=sys.stderr)
         return 1
 
-    def threshold(env: str) -> float | None:
-        return args.threshold if args.threshold is not None else plots.TABLE2_ENVS.get(env, (None, None, None))[2]
-
-    table = summarise(all_jobs, threshold, args.window)
+    table = summarise(all_jobs, threshold(args), args.window)
     store(args.out, {"summary.md": table.encode()})
     print(table)
     return 0

@@ -300,6 +300,20 @@ def test_a_sweep_asked_for_more_steps_goes_on_from_the_checkpoints_and_restarts_
     assert restarted != [[x for i, x in enumerate(line.split(",")) if i != 2] for line in stale.splitlines()[2:]]
 
 
+def test_sweep_summary_of_a_sweep_in_progress_runs_nothing(tmp_path, capsys):
+    rc, _ = run_sweep(tmp_path / "s", capsys)
+    assert rc == 0
+    unfinished = tmp_path / "s" / "CartPole-v1" / "buffer_2_sample_1__seed1" / "summary.json"
+    unfinished.unlink()
+    rc, out = run_sweep(tmp_path / "s", capsys, "--summary")
+    assert rc == 0 and "1 runs to do (1 already finished)" in out
+    assert "| `--buffer 0` | " in out and "--buffer 2 --sample 1" not in out
+    assert not unfinished.exists()  # not run
+    with pytest.raises(SystemExit) as e:
+        run_sweep(tmp_path / "s", capsys, "--workers", "0")
+    assert e.value.code == 2 and "--workers must be at least 1, got 0" in capsys.readouterr().err
+
+
 def test_sweep_summary_counts_seeds_at_the_end_collapses_and_wall_time(tmp_path):
     """Seed 1 climbs to 100 and stays; seed 2 reaches 100 later, then falls to 20 (collapsed); window 10."""
     climbs = [10.0] * 10 + [100.0] * 30

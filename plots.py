@@ -300,16 +300,20 @@ def legend_order(item: tuple[str, list[str]]) -> tuple[int, str]:
     return (int(size), name) if size.isdigit() else (0, name)
 
 
-def plot_table2(sweep_dir: str, out: str, window: int = 100) -> list[list[str]]:
-    """The Table II grid: a row per environment of ``sweep_dir``, columns (A), (B), (C).
+def plot_table2(sweep_dir: str, out: str, window: int = 100, envs: list[str] | None = None) -> list[list[str]]:
+    """The Table II grid: a row per environment of ``sweep_dir`` (or of ``envs`` alone), columns (A), (B), (C).
 
     -> the legend labels of each panel, row by row.
     """
     if not os.path.isdir(sweep_dir):
         raise RunDirError(f"{sweep_dir}: not a directory (give the --out of a sweep.py --table2 run)")
-    envs = [e for e in TABLE2_ENVS if os.path.isdir(os.path.join(sweep_dir, e))]
-    if not envs:
+    found = [e for e in TABLE2_ENVS if os.path.isdir(os.path.join(sweep_dir, e))]
+    if not found:
         raise RunDirError(f"{sweep_dir}: no environment folders ({', '.join(TABLE2_ENVS)})")
+    missing = [e for e in envs or [] if e not in found]
+    if missing:
+        raise RunDirError(f"{sweep_dir}: no folder for {', '.join(missing)} (it has {', '.join(found)})")
+    envs = [e for e in found if e in envs] if envs else found
     rows = [table2_panels(os.path.join(sweep_dir, env), env) for env in envs]
     row_inches = 3.6 + max(legend_inches([groups for _, groups in row]) for row in rows)
     fig, axes = pyplot().subplots(len(envs), 3, figsize=(15, row_inches * len(envs)), squeeze=False)
@@ -335,8 +339,11 @@ def main(argv: list[str] | None = None) -> int:
         help="figure file: .png, .svg or .pdf (default: curves.png in the runs' common folder, "
         "table2.png in SWEEP_DIR)",
     )
+    parser.add_argument("--envs", nargs="+", help="with --table2: these environments only (default: all it has)")
     parser.add_argument("--window", type=int, default=100, help="running-average window in episodes")
     args = parser.parse_args(argv)
+    if args.envs and not args.table2:
+        parser.error("--envs goes with --table2")
     if bool(args.runs) == bool(args.table2):
         parser.error("give run directories or --table2 SWEEP_DIR (one of the two)")
     if args.out is None:  # beside the runs, never in the current folder
@@ -344,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out = os.path.join(os.path.relpath(folder), "table2.png" if args.table2 else "curves.png")
     try:
         if args.table2:
-            plot_table2(args.table2, args.out, args.window)
+            plot_table2(args.table2, args.out, args.window, args.envs)
         else:
             plot_runs(args.runs, args.out, args.window)
     except RunDirError as e:

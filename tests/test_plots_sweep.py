@@ -230,6 +230,19 @@ def test_table2_grid_has_three_panels_per_env(tmp_path):
     assert plots.main(["--table2", str(tmp_path / "empty"), "-o", str(out)]) == 2
 
 
+def test_table2_envs_picks_rows_and_names_a_missing_one(tmp_path, capsys):
+    for env in ("CartPole-v1", "MountainCar-v0"):
+        synthetic_seeds(tmp_path / "sweep" / env, "b0", 2, 10, buffer=0, sample=0)
+        synthetic_seeds(tmp_path / "sweep" / env, "b5", 2, 15, buffer=5, sample=5)
+    both = plots.plot_table2(str(tmp_path / "sweep"), str(tmp_path / "both.png"))
+    one = plots.plot_table2(str(tmp_path / "sweep"), str(tmp_path / "one.png"), envs=["MountainCar-v0"])
+    assert len(both) == 6 and len(one) == 3  # three panels per env row
+    sweep_dir = str(tmp_path / "sweep")
+    assert plots.main(["--table2", sweep_dir, "--envs", "Hopper-v5", "-o", str(tmp_path / "x.png")]) == 2
+    assert "no folder for Hopper-v5 (it has CartPole-v1, MountainCar-v0)" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
 def test_table2_settings_follow_the_paper():
     classic = plots.table2_settings("CartPole-v1")
     assert classic[0] == "--buffer 0"

@@ -162,6 +162,14 @@ def run_ray(jobs: list[Job], address: str) -> Iterator[tuple[Job, int, dict[str,
         ray.shutdown()
 
 
+def common_flags(setting: str, flags: str) -> list[str]:
+    """``--flags`` for one setting. A replay correction is left out of a setting without replay (``--buffer
+    0``): there is nothing to correct (a2cer.py refuses it), and the baseline of a corrected Table II is A2C."""
+    if re.search(r"(^|\s)--buffer[= ]0(\s|$)", setting):
+        flags = re.sub(r"(^|\s)--correction[= ]\S+", " ", flags)
+    return shlex.split(flags)
+
+
 def make_jobs(args: argparse.Namespace) -> list[Job]:
     jobs = []
     for env in args.envs:
@@ -169,7 +177,7 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
         steps = args.total_steps or plots.TABLE2_ENVS[env][1]
         for setting in settings:
             for seed in args.seeds:
-                flags = [*shlex.split(setting), *shlex.split(args.flags), "--env", env, "--seed", str(seed)]
+                flags = [*shlex.split(setting), *common_flags(setting, args.flags), "--env", env, "--seed", str(seed)]
                 flags += ["--total-steps", str(steps), "--quiet"]
                 run_dir = os.path.join(args.out, env, f"{run_name(setting)}__seed{seed}")
                 jobs.append(Job(env, setting, seed, flags, run_dir))

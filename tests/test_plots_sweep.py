@@ -355,6 +355,17 @@ def test_collapse_is_half_the_best_or_twice_a_negative_best():
     assert not sweep.collapsed(np.array([500.0, 1.0, 1.0, 1.0]), 4)  # a lucky first episode is not a best
 
 
+def test_a_corrected_table2_runs_its_baseline_as_plain_a2c():
+    args = sweep.parse_args(["--out", "o", "--table2", "--envs", "CartPole-v1", "--seeds", "1"]
+                            + ["--flags", "--correction vtrace --nenvs 4"])  # fmt: skip
+    jobs = {job.setting: job.flags for job in sweep.make_jobs(args)}
+    assert "--correction" not in jobs["--buffer 0"] and "--nenvs" in jobs["--buffer 0"]
+    assert all(flags[flags.index("--correction") + 1] == "vtrace" for s, flags in jobs.items() if s != "--buffer 0")
+    for flags in jobs.values():  # every run a2cer.py accepts
+        given = cli.parse(a2cer.Config, flags)[0]
+        cli.validate(a2cer.preset_config(**given))
+
+
 def test_sweep_names_keep_signs():
     assert sweep.run_name("--buffer 10 --log-std-init -0.5") == "buffer_10_log-std-init_-0.5"
     assert sweep.run_name("--buffer 10 --log-std-init 0.5") != sweep.run_name("--buffer 10 --log-std-init -0.5")

@@ -242,21 +242,30 @@ def pyplot():
     return plt
 
 
+PANELS_PER_ROW = 3
+
+
 def plot_runs(run_dirs: list[str], out: str, window: int = 100) -> list[list[str]]:
     """Learning curves of ``run_dirs`` written to ``out``: one panel per env, in the order the runs come,
-    one curve per setting (seeds averaged). -> the legend labels of each panel.
+    ``PANELS_PER_ROW`` to a row, one curve per setting (seeds averaged). -> the legend labels of each panel.
     """
     by_env: dict[str, list[str]] = {}
     for d in run_dirs:
         by_env.setdefault(read_config(d)["env"], []).append(d)
     panels = {env: group_runs(dirs) for env, dirs in by_env.items()}
-    size = (1.5 + 5.5 * len(panels), 4.5 + legend_inches(list(panels.values())))
-    fig, axes = pyplot().subplots(1, len(panels), figsize=size, squeeze=False)
+    cols = min(len(panels), PANELS_PER_ROW)
+    rows = -(-len(panels) // cols)
+    size = (1.5 + 5.5 * cols, (4.5 + legend_inches(list(panels.values()))) * rows)
+    fig, axes = pyplot().subplots(rows, cols, figsize=size, squeeze=False)
     labels = []
-    for ax, (env, groups) in zip(axes[0], panels.items(), strict=True):
+    for i, (env, groups) in enumerate(panels.items()):
+        ax = axes[i // cols][i % cols]
         labels.append(draw_curves(ax, groups, window))
         ax.set_title(env)
-    axes[0][0].set_ylabel(f"Return (running mean of {window} episodes)")
+        if i % cols == 0:
+            ax.set_ylabel(f"Return (running mean of {window} episodes)")
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
     single = all(len(dirs) == 1 for groups in panels.values() for dirs in groups.values())
     fig.suptitle("One run per curve" if single else "Mean over seeds, band: one standard deviation", fontsize=10)
     fig.tight_layout()

@@ -130,6 +130,18 @@ def test_curves_of_several_envs_get_one_panel_each(tmp_path):
     ]
 
 
+def test_more_envs_than_a_row_holds_wrap_onto_a_second_row(tmp_path):
+    from matplotlib.image import imread
+
+    envs = ["CartPole-v1", "MountainCar-v0", "Hopper-v5", "HalfCheetah-v5"]
+    dirs = [d for i, env in enumerate(envs) for d in synthetic_seeds(tmp_path, env, 1, 10 + i, env=env)]
+    plots.plot_runs(dirs[:3], str(tmp_path / "three.png"))
+    labels = plots.plot_runs(dirs, str(tmp_path / "four.png"))
+    assert len(labels) == 4
+    three, four = imread(tmp_path / "three.png").shape, imread(tmp_path / "four.png").shape
+    assert four[1] == three[1] and four[0] > 1.8 * three[0]  # as wide as a full row, two rows high
+
+
 def test_settings_with_the_same_label_keep_their_own_curves(tmp_path):
     dirs = synthetic_seeds(tmp_path, "slow", 2, 10, buffer=0, sample=0)
     dirs += synthetic_seeds(tmp_path, "fast", 1, 30, buffer=0, sample=0, lr=0.002, lr_schedule="linear")

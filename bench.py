@@ -128,12 +128,10 @@ def seconds_per_call(fn, seconds: float) -> float:
     return (time.perf_counter() - t0) / calls
 
 
-def matmul_shapes(layer, x: np.ndarray) -> tuple[tuple[int, int, int], ...]:
-    """(M, K, N) of each matrix product of ``layer``'s forward, then of its backward, for input x."""
-    if isinstance(layer, nets.Conv2d):
-        k, c, f = layer.k, x.shape[3], layer.params["W"].shape[3]
-        h, w = (x.shape[1] - k) // layer.stride + 1, (x.shape[2] - k) // layer.stride + 1
-        m, kk = x.shape[0] * h * w, k * k * c
+def matmul_shapes(layer, x: np.ndarray, out: np.ndarray) -> tuple[tuple[tuple[int, int, int], ...], ...]:
+    """(M, K, N) of each matrix product of ``layer``'s forward, then of its backward, for input x and output out."""
+    if isinstance(layer, nets.Conv2d):  # im2col: one row per output position, one column per window entry
+        m, kk, f = out.size // out.shape[3], layer.k * layer.k * x.shape[3], out.shape[3]
     elif isinstance(layer, nets.Linear):
         m, (kk, f) = x.shape[0], layer.params["W"].shape
     else:
@@ -152,7 +150,7 @@ def bench_cnn(batch: int, repeats: int, seconds: float) -> list[dict]:
     for i, layer in enumerate(trunk.layers):
         out = layer.forward(x)
         dout = rng.standard_normal(out.shape).astype(np.float32)
-        shapes = matmul_shapes(layer, x)
+        shapes = matmul_shapes(layer, x, out)
         mats = [[(rng.standard_normal((m, k), dtype=np.float32), rng.standard_normal((k, n), dtype=np.float32))
                  for m, k, n in part] for part in shapes]  # fmt: skip
         times = {"forward": [], "backward": [], "forward matmul": [], "backward matmul": []}

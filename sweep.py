@@ -228,8 +228,10 @@ def summarise(jobs: list[Job], threshold: Callable[[str], float | None], window:
                 hits += [hit] if hit is not None else []
                 collapses += collapsed(returns, window) if len(returns) else 0
             at_end = f"{sum(f >= limit for f in finals)}/{len(runs)}" if limit is not None else "-"
-            median_hit = f"{np.median(hits):,.0f} ({len(hits)} reached)" if hits else "- (0 reached)"
-            median_hit = median_hit if limit is not None else "-"
+            if limit is None:
+                median_hit = "-"
+            else:
+                median_hit = f"{np.median(hits):,.0f} ({len(hits)} reached)" if hits else "- (0 reached)"
             wall = np.median([wall_seconds(r) for r in runs])
             lines.append(
                 f"| `{setting}` | {at_end} | {median_hit} | {np.median(finals):.1f} | {np.min(finals):.1f} "
@@ -276,7 +278,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def threshold(args: argparse.Namespace) -> Callable[[str], float | None]:
     """env -> the running mean that counts as solved: --threshold, else the env's in plots.TABLE2_ENVS."""
-    return lambda env: args.threshold if args.threshold is not None else plots.TABLE2_ENVS.get(env, (0, 0, None))[2]
+    return lambda env: (
+        args.threshold if args.threshold is not None else plots.TABLE2_ENVS.get(env, (None, None, None))[2]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

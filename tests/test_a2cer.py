@@ -631,8 +631,8 @@ def test_bench_cnn_counts_the_products_the_layers_compute():
     x = rng.uniform(0, 1, (3, 84, 84, 4)).astype(np.float32)
     products = 0
     for layer in nets.cnn((84, 84, 4), rng, dtype=np.float32).layers:
-        forward, backward = bench.matmul_shapes(layer, x)
         out = layer.forward(x)
+        forward, backward = bench.matmul_shapes(layer, x, out)
         if isinstance(layer, nets.Conv2d):
             assert forward == ((*layer.cols.shape, out.shape[3]),)
         if isinstance(layer, (nets.Conv2d, nets.Linear)):

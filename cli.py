@@ -55,6 +55,7 @@ PRESETS: dict[str, dict] = {
     "Hopper-v5": {**MUJOCO_A2C, "log_std_init": 0.0, "lr": 1e-3},
     # HalfCheetah: 4 envs, four times the updates per env step (the Zoo's A2C, 3041, uses 1 env). Our
     # runs, seeds 1-3 at 1M: median 1530 with 4 envs, 1327 with 16; seeds 1-5 after the fix: 1408 with 4.
+    # Replay with V-trace collapses with 4 envs (4 of 5 seeds) and not with --nenvs 16 (0 of 10).
     "HalfCheetah-v5": {**MUJOCO_A2C, "nenvs": 4},
     "Humanoid-v5": MUJOCO_A2C,
     # Atari: Breakout and BeamRider press FIRE after resets and lost lives, as baselines does (it also

@@ -362,12 +362,13 @@ class Run:
     step: int = 0  # env steps so far, over all threads
     update: int = 0
     seconds: dict[str, float] = dataclasses.field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
+    started: float = dataclasses.field(default_factory=time.time)  # when this process began the run (or its resume)
+    earlier_seconds: float = 0.0  # a resumed run's earlier parts, to their last checkpoint (NaN: not recorded)
 
 
 def start_run(config: Config) -> Run:
-    """The envs, network, optimizer and replay buffer for a resolved ``config``; restored from its
-    --load or --resume checkpoint (a resumed run goes on with the stored RNG, counters and replay lists).
-    """
+    """The envs, network, optimizer and replay buffer for a resolved ``config``; restored from its --load or
+    --resume checkpoint (a resumed run goes on with the stored RNG, counters, replay lists and wall seconds)."""
     rng = np.random.default_rng(config.seed)
     envs, model = build(config, rng)
     n, t = config.nenvs, config.nsteps
@@ -380,6 +381,7 @@ def start_run(config: Config) -> Run:
             if config.resume:  # go on exactly where the checkpoint stopped, but for the env states
                 rng.bit_generator.state = json.loads(str(extra["rng"]))
                 run.step, run.update = (int(x) for x in extra["counters"])
+                run.earlier_seconds = float(extra["seconds"]) if "seconds" in extra else math.nan
                 if replay is not None:
                     replay.load_state_dict(extra)
         envs.seed = config.seed + run.update  # a resumed run starts fresh episodes, not the first ones again
@@ -457,7 +459,7 @@ def train(config: Config) -> dict:
                 runs.save_checkpoint(run)
             progress.show(run.step, recent, force=last)
         runs.save_checkpoint(run)
-    return runs.finish(config, run.step, run.update, log.episode_count, recent, progress, run.seconds, stop["signal"])
+    return runs.finish(config, run, log.episode_count, recent, progress, stop["signal"])
 
 
 def load_policy(path: str, nenvs: int, seed: int, env: str | None = None) -> tuple[Config, Envs, nets.ActorCritic]:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -364,6 +365,7 @@ def save_checkpoint(run) -> None:
         "config": np.array(json.dumps(dataclasses.asdict(run.config))),
         "rng": np.array(json.dumps(run.rng.bit_generator.state)),
         "counters": np.array([run.step, run.update]),
+        "seconds": np.array(total_seconds(run)),  # a resume adds its own to them
     }
     try:
         nets.save_checkpoint(run.config.save, run.model, run.opt, extra)
@@ -371,6 +373,11 @@ def save_checkpoint(run) -> None:
         raise OSError(
             f"cannot write {run.config.save} ({e.strerror or e}); {last_checkpoint(run.config.save)}"
         ) from None
+
+
+def total_seconds(run) -> float:
+    """Wall seconds of ``run`` over all its parts; NaN when resumed from a checkpoint that did not record them."""
+    return run.earlier_seconds + time.time() - run.started
 
 
 def last_checkpoint(path: str) -> str:
@@ -430,11 +437,9 @@ def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: in
         print(f"resuming {config.logdir} at step {step:,} (episodes in flight restart)")
 
 
-def finish(
-    config, step: int, updates: int, episodes: int, recent: deque, progress: ProgressLine,
-    seconds_by_phase: dict[str, float], signal_name: str | None,
-) -> dict:  # fmt: skip
-    """Write summary.json and say how the run ended: solved or not, by the env's reward threshold. -> the summary."""
+def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, signal_name: str | None) -> dict:
+    """Write summary.json for ``run`` (an ``a2cer.Run``) and say how it ended: solved or not, by the env's reward
+    threshold. -> the summary."""
     threshold = check_env_id(config.env).reward_threshold  # Gymnasium's: CartPole-v1 475, InvertedPendulum 950
     first = None
     if threshold is not None and episodes:
@@ -445,20 +450,21 @@ def finish(
         "env": config.env,
         "logdir": config.logdir,
         "model": config.save,
-        "steps": step,
-        "updates": updates,
+        "steps": run.step,
+        "updates": run.update,
         "episodes": episodes,
         "return_mean_100": mean,
         "threshold": threshold,
         "first_step_at_threshold": None if first is None else int(first),
-        "seconds": time.time() - progress.t0,
-        "seconds_by_phase": {k: round(v, 3) for k, v in seconds_by_phase.items()},
+        "seconds": time.time() - progress.t0,  # this process's: the run, or its resumed part
+        "seconds_total": None if math.isnan(total := total_seconds(run)) else total,  # all parts
+        "seconds_by_phase": {k: round(v, 3) for k, v in run.seconds.items()},
         "interrupted": signal_name is not None,
         "signal": signal_name,
     }
     write_atomic(os.path.join(config.logdir, "summary.json"), json.dumps(summary, indent=2) + "\n")
     if not config.quiet or signal_name:  # how to go on is said even under --quiet
-        print(end_message(step, summary["seconds"], len(recent), mean, threshold, first, signal_name))
+        print(end_message(run.step, summary["seconds"], len(recent), mean, threshold, first, signal_name))
         print(f"outputs in {config.logdir}; plot them with: {python()} plots.py {config.logdir}")
         if signal_name:
             print(f"continue with: {python()} a2cer.py --resume {config.logdir}")

@@ -14,8 +14,8 @@ settings of the paper's Table II (``plots.TABLE2_GRIDS``) for each environment. 
 setting, how many seeds end at the threshold, the median steps to it over the seeds that reached it (the
 paper's Sec. III-C metric, running mean of the last 100 episodes), the median and worst final running mean,
 the seeds that collapsed (ended below half of their own best running mean) and the median wall time of a
-run; it is also written to ``OUT/summary.md``. The same command with ``--summary`` prints it for the runs
-finished so far and runs nothing (a look at a sweep in progress).
+run (all its parts, for a resumed one); it is also written to ``OUT/summary.md``. The same command with
+``--summary`` prints it for the runs finished so far and runs nothing (a look at a sweep in progress).
 
 With ``--ray ADDRESS`` (``pip install -r requirements-ray.txt``) every run is a Ray task on that cluster
 (``--ray local`` starts one on this machine). A task runs in a temporary folder and returns the files of
@@ -198,9 +198,13 @@ def running_mean_full(returns: np.ndarray, window: int) -> np.ndarray:
 
 
 def wall_seconds(run_dir: str) -> float:
+    """A run's wall seconds over all its parts (a resumed run's too); NaN when not recorded. Summaries of
+    versions before ``seconds_total`` hold only ``seconds``: the last part's."""
     try:
         with open(os.path.join(run_dir, "summary.json")) as f:
-            return float(json.load(f)["seconds"])
+            summary = json.load(f)
+        total = summary.get("seconds_total", summary["seconds"])
+        return np.nan if total is None else float(total)
     except (OSError, ValueError, KeyError):
         return np.nan
 
@@ -232,10 +236,12 @@ def summarise(jobs: list[Job], threshold: Callable[[str], float | None], window:
                 median_hit = "-"
             else:
                 median_hit = f"{np.median(hits):,.0f} ({len(hits)} reached)" if hits else "- (0 reached)"
-            wall = np.median([wall_seconds(r) for r in runs])
+            walls = [w for w in map(wall_seconds, runs) if not np.isnan(w)]
+            wall = f"{np.median(walls):.0f}" if walls else "-"
+            wall += f" ({len(walls)} recorded)" if 0 < len(walls) < len(runs) else ""
             lines.append(
                 f"| `{setting}` | {at_end} | {median_hit} | {np.median(finals):.1f} | {np.min(finals):.1f} "
-                f"| {collapses}/{len(runs)} | {wall:.0f} |"
+                f"| {collapses}/{len(runs)} | {wall} |"
             )
         lines.append("")
     return "\n".join(lines)

@@ -345,7 +345,7 @@ def short_config(tmp_path, name, **kw):
 
 def model_arrays(path):
     with np.load(path) as data:
-        return {k: data[k] for k in data.files if k not in ("config",)}
+        return {k: data[k] for k in data.files if k not in ("config", "seconds")}  # seconds: the wall time
 
 
 def monitor_returns(run_dir):
@@ -420,7 +420,8 @@ def test_cli_run_writes_the_four_outputs_and_eval_reads_them(tmp_path):
     summary = json.loads((logdir / "summary.json").read_text())
     phases = summary["seconds_by_phase"]
     assert list(phases) == list(a2cer.PHASES) and all(v > 0 for v in phases.values())
-    assert sum(phases.values()) <= summary["seconds"]
+    assert sum(phases.values()) <= summary["seconds"] <= summary["seconds_total"]  # one part: nearly equal
+    assert summary["seconds_total"] - summary["seconds"] < 5  # only the start before the first update differs
     ev = run_cli("--load", str(logdir / "model.npz"), "--eval", "3")
     assert ev.returncode == 0, ev.stderr
     assert "over 3 episodes" in ev.stdout

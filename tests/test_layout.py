@@ -35,12 +35,12 @@ SAME_ARRAY_RUNS = {
 
 def model_arrays(code_dir: str, flags: list[str], logdir: str) -> dict[str, np.ndarray]:
     """Train ``a2cer.py`` of ``code_dir`` with ``flags``; -> the arrays of its model.npz but the stored
-    config (which holds the run's own paths)."""
+    config (which holds the run's own paths) and wall seconds."""
     cmd = [sys.executable, os.path.join(code_dir, "a2cer.py"), *flags, "--logdir", logdir, "--quiet"]
     out = subprocess.run(cmd, cwd=os.path.dirname(logdir), capture_output=True, text=True, timeout=300)  # not the repo
     assert out.returncode == 0, out.stderr
     with np.load(os.path.join(logdir, "model.npz")) as data:
-        return {k: data[k] for k in data.files if k != "config"}
+        return {k: data[k] for k in data.files if k not in ("config", "seconds")}
 
 
 def test_the_move_changed_no_array(tmp_path):

@@ -356,6 +356,20 @@ def test_sweep_summary_counts_seeds_at_the_end_collapses_and_wall_time(tmp_path)
         sweep.summarise(jobs, lambda env: None, window=10).splitlines()[4]
         == "| `--buffer 0` | - | - | 60.0 | 20.0 | 1/2 | 40 |"
     )
+    with open(os.path.join(jobs[1].run_dir, "summary.json"), "w") as f:  # seed 2 resumed from an older checkpoint
+        json.dump({"seconds": 5.0, "seconds_total": None}, f)
+    assert sweep.summarise(jobs, lambda env: None, window=10).splitlines()[4].endswith("| 1/2 | 30 (1 recorded) |")
+
+
+def test_wall_time_is_the_whole_run_over_its_resumed_parts(tmp_path):
+    for name, summary, wall in (
+        ("resumed", {"seconds": 44.0, "seconds_total": 1797.0}, 1797.0),  # the last part alone was 44 s
+        ("unrecorded", {"seconds": 44.0, "seconds_total": None}, np.nan),  # resumed from an older checkpoint
+        ("older", {"seconds": 30.0}, 30.0),  # a summary written before seconds_total
+    ):
+        os.makedirs(tmp_path / name)
+        (tmp_path / name / "summary.json").write_text(json.dumps(summary))
+        np.testing.assert_equal(sweep.wall_seconds(str(tmp_path / name)), wall)
 
 
 def test_collapse_is_half_the_best_or_twice_a_negative_best():

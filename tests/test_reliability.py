@@ -197,11 +197,14 @@ def test_interrupt_then_resume(tmp_path, how):
         assert proc.returncode == -signal.SIGKILL
     before = (logdir / "monitor.csv").read_text().splitlines()
     with np.load(logdir / "model.npz") as data:
-        ckpt_step = int(data["counters"][0])
+        ckpt_step, ckpt_seconds = int(data["counters"][0]), float(data["seconds"])
     resumed = cli("--resume", str(logdir))
     assert resumed.returncode == 0, resumed.stderr
     assert f"resuming {logdir} at step {ckpt_step:,}" in resumed.stdout
-    assert json.loads((logdir / "summary.json").read_text())["steps"] == TOTAL
+    summary = json.loads((logdir / "summary.json").read_text())
+    assert summary["steps"] == TOTAL
+    # the wall time counts the first part to its checkpoint and the resumed part (not the time in between)
+    assert ckpt_seconds > 0 and 0 <= summary["seconds_total"] - summary["seconds"] - ckpt_seconds < 5
     monitor = check_logs_complete(logdir, TOTAL, 25, 8)
     kept = [line for line in before[2:] if int(line.split(",")[4]) <= ckpt_step]
     after = (logdir / "monitor.csv").read_text().splitlines()

@@ -51,7 +51,8 @@ PRESETS: dict[str, dict] = {
     # Hopper: log-std 0 and lr 1e-3. Our runs, seeds 1-3 at 1M: the settings above stood still on two
     # seeds (998, 999: 1000 steps of the alive bonus); log-std 0 hopped on all three but fell often (median
     # 975); entropy 0.01 (Tianshou's) 883 and 898; 4 envs 985; log-std 0 with lr 1e-3 median 1258. Seeds 1-5
-    # after the reward-scaling fix: median 576 (374 to 1019), below the 1000 target (docs/results.md).
+    # after the reward-scaling fix: median 576 (374 to 1019), below the 1000 target (docs/results.md);
+    # seeds 1-3 re-run after it: log-std 0 with lr 7e-4 950, the settings above 1055 with two seeds standing.
     "Hopper-v5": {**MUJOCO_A2C, "log_std_init": 0.0, "lr": 1e-3},
     # HalfCheetah: 4 envs, four times the updates per env step (the Zoo's A2C, 3041, uses 1 env). Our
     # runs, seeds 1-3 at 1M: median 1530 with 4 envs, 1327 with 16; seeds 1-5 after the fix: 1408 with 4.

@@ -20,7 +20,7 @@ from envs import InputError, check_env_id, is_atari
 
 # Tianshou's MuJoCo A2C benchmark settings (16 envs x 5 steps, RMSProp lr 7e-4 decayed linearly,
 # GAE 0.95, return normalisation, log-std initialised to -0.5), with the entropy bonus off: in our
-# Hopper tuning runs (1M steps, seed 1) entropy 0.01 ended at a running mean of 883, entropy 0 at 999.
+# Hopper tuning runs (1M steps, seed 1, before the reward-scaling fix) entropy 0.01 ended at 883, entropy 0 at 999.
 MUJOCO_A2C = {
     "gae_lambda": 0.95,
     "lr_schedule": "linear",
@@ -48,10 +48,10 @@ PRESETS: dict[str, dict] = {
     # Our tuning runs (docs/results.md; 3 seeds each of lr 1e-3, 2e-3 and 3e-3 with 8 envs): 8 envs,
     # lr 3e-3 decayed linearly, no entropy bonus, observation normalisation (on for MuJoCo anyway).
     "InvertedPendulum-v5": {"nenvs": 8, "lr": 3e-3, "lr_schedule": "linear", "ent_coef": 0.0, "norm_obs": True},
-    # Hopper: log-std 0 and lr 1e-3. Our runs, seeds 1-3 at 1M: the settings above stood still on two
-    # seeds (998, 999: 1000 steps of the alive bonus); log-std 0 hopped on all three but fell often (median
-    # 975); entropy 0.01 (Tianshou's) 883 and 898; 4 envs 985; log-std 0 with lr 1e-3 median 1258. Seeds 1-5
-    # after the reward-scaling fix: median 576 (374 to 1019), below the 1000 target (docs/results.md);
+    # Hopper: log-std 0 and lr 1e-3. Our runs, seeds 1-3 at 1M, before the reward-scaling fix: the settings
+    # above stood still on two seeds (999, 998: 1000 steps of the alive bonus); log-std 0 hopped on all three
+    # but fell often (median 975); entropy 0.01 (Tianshou's) 883 and 898; 4 envs 985; log-std 0 with lr 1e-3
+    # median 1258. Seeds 1-5 after the fix: median 576 (374 to 1019), below the 1000 target (docs/results.md);
     # seeds 1-3 re-run after it: log-std 0 with lr 7e-4 950, the settings above 1055 with two seeds standing.
     "Hopper-v5": {**MUJOCO_A2C, "log_std_init": 0.0, "lr": 1e-3},
     # HalfCheetah: 4 envs, four times the updates per env step (the Zoo's A2C, 3041, uses 1 env). Our

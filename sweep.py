@@ -14,7 +14,8 @@ settings of the paper's Table II (``plots.TABLE2_GRIDS``) for each environment. 
 setting, how many seeds end at the threshold, the median steps to it over the seeds that reached it (the
 paper's Sec. III-C metric, running mean of the last 100 episodes), the median and worst final running mean,
 the seeds that collapsed (ended below half of their own best running mean) and the median wall time of a
-run (all its parts, for a resumed one); it is also written to ``OUT/summary.md``. The same command with
+run (all its parts, for a resumed one); it is also written to ``OUT/summary.md``, beside the tables of earlier
+sweeps into OUT for other envs and settings. The same command with
 ``--summary`` prints it for the runs finished so far and runs nothing (a look at a sweep in progress).
 
 With ``--ray ADDRESS`` (``pip install -r requirements-ray.txt``) every run is a Ray task on that cluster
@@ -247,6 +248,20 @@ def summarise(jobs: list[Job], threshold: Callable[[str], float | None], window:
     return "\n".join(lines)
 
 
+def merge_summaries(old: str, new: str) -> str:
+    """``new`` (``summarise``'s tables) with what ``old``, the summary.md of earlier sweeps into the same OUT,
+    holds beyond it: the tables of other envs and, in an env of both, the rows of other settings."""
+
+    def tables(text: str) -> dict[str, list[str]]:  # env -> "### env ...", "", header, "|---|", one row a setting
+        return {block.split(" (")[0]: ("### " + block).rstrip("\n").split("\n") for block in text.split("### ")[1:]}
+
+    merged = tables(old)
+    for env, lines in tables(new).items():
+        settings = {row.split(" | ")[0] for row in lines[4:]}
+        merged[env] = lines + [row for row in merged.get(env, [])[4:] if row.split(" | ")[0] not in settings]
+    return "\n\n".join("\n".join(lines) for lines in merged.values()) + "\n"
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="sweep folder; each run gets OUT/<env>/<setting>__seed<S>")
@@ -312,7 +327,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
     table = summarise(all_jobs, threshold(args), args.window)
-    store(args.out, {"summary.md": table.encode()})
+    path = os.path.join(args.out, "summary.md")  # earlier sweeps' tables of other envs and settings are kept
+    old = open(path).read() if os.path.exists(path) else ""
+    store(args.out, {"summary.md": merge_summaries(old, table).encode()})
     print(table)
     return 0
 

@@ -8,6 +8,7 @@ thread order) and take the running mean over the last ``window`` episodes.
     python plots.py runs/CartPole-v1__b10_s5__seed1          # -> runs/CartPole-v1__b10_s5__seed1/curves.png
     python plots.py runs/CartPole-v1__b0_s0__seed1 runs/CartPole-v1__b10_s5__seed1 -o curves.png
     python plots.py --table2 runs/table2                     # the grid of Table II -> runs/table2/table2.png
+    python plots.py runs/atari/*/* --at 500000 1250000 2500000  # a table: each run's running mean at those steps
 
 Runs that differ only in their seed form one curve: the mean over seeds with a band of one standard
 deviation, up to where the shortest seed ends (at a constant learning rate ``--total-steps`` is only a
@@ -99,6 +100,36 @@ def steps_to_threshold(steps: np.ndarray, returns: np.ndarray, threshold: float,
     rm = running_mean(returns, window)
     hit = np.flatnonzero((rm >= threshold) & (np.arange(len(rm)) >= window - 1))
     return float(steps[hit[0]]) if len(hit) else None
+
+
+def running_mean_at(steps: np.ndarray, returns: np.ndarray, at: float, window: int = 100) -> float | None:
+    """The mean of the last ``window`` episodes that ended by env step ``at`` (fewer at the start; None: none had)."""
+    ended = int(np.searchsorted(steps, at, side="right"))
+    return float(np.mean(returns[max(0, ended - window) : ended])) if ended else None
+
+
+def steps_done(run_dir: str, steps: np.ndarray) -> int:
+    """Env steps a run has trained: summary.json's at its end, else (a run still going) its last episode's."""
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
+            return int(json.load(f)["steps"])
+    except (OSError, ValueError, KeyError):
+        return int(steps[-1]) if len(steps) else 0
+
+
+def table_at(run_dirs: list[str], at: list[int], window: int = 100) -> str:
+    """A Markdown table: per run its env, seed and running mean at each step of ``at`` ("-": not trained that far)."""
+    lines = ["| run | env | seed | " + " | ".join(f"at {a:,} steps" for a in at) + " |"]
+    lines.append("|---" * (3 + len(at)) + "|")
+    for d in run_dirs:
+        config, (steps, returns) = read_config(d), read_monitor(d)
+        done = steps_done(d, steps)
+        cells = []
+        for a in at:
+            value = running_mean_at(steps, returns, a, window) if done >= a else None
+            cells.append("-" if value is None else f"{value:.1f}")
+        lines.append(f"| {d} | {config['env']} | {config['seed']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def label(config: dict) -> str:
@@ -350,15 +381,26 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--envs", nargs="+", help="with --table2: these environments only (default: all it has)")
     parser.add_argument("--window", type=int, default=100, help="running-average window in episodes")
+    parser.add_argument(
+        "--at", nargs="+", type=int, metavar="STEP",
+        help="print a table of each run's running mean at these env steps instead of plotting",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     if args.envs and not args.table2:
         parser.error("--envs goes with --table2")
+    if args.at and (args.table2 or args.out):
+        parser.error("--at prints a table of run directories: no --table2, no --out")
+    if args.at and min(args.at) <= 0:
+        parser.error(f"--at takes positive env steps, got {min(args.at)}")
     if bool(args.runs) == bool(args.table2):
         parser.error("give run directories or --table2 SWEEP_DIR (one of the two)")
     if args.out is None:  # beside the runs, never in the current folder
         folder = args.table2 or os.path.commonpath([os.path.abspath(r) for r in args.runs])
         args.out = os.path.join(os.path.relpath(folder), "table2.png" if args.table2 else "curves.png")
     try:
+        if args.at:
+            print(table_at(args.runs, args.at, args.window))
+            return 0
         if args.table2:
             plot_table2(args.table2, args.out, args.window, args.envs)
         else:

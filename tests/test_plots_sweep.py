@@ -43,6 +43,21 @@ def test_metric_sorts_all_threads_by_time_then_averages(tmp_path):
     assert plots.steps_to_threshold(steps, returns, 7.0, window=2) is None  # 8 alone is not a full window
 
 
+def test_running_mean_at_a_step_counts_the_episodes_ended_by_then_and_marks_steps_not_trained(tmp_path, capsys):
+    run = fake_run(tmp_path / "r", [(2, 1, 0, 0, 10), (4, 1, 0, 0, 20), (9, 1, 0, 0, 30)], seed=7)
+    steps, returns = plots.read_monitor(run)
+    assert plots.running_mean_at(steps, returns, 9, window=2) is None  # no episode had ended
+    assert plots.running_mean_at(steps, returns, 20, window=2) == 3.0  # the episode ending at step 20 counts
+    assert plots.running_mean_at(steps, returns, 29, window=2) == 3.0
+    assert plots.running_mean_at(steps, returns, 30, window=2) == 6.5  # (4 + 9) / 2: the window slides
+    assert plots.main([run, "--at", "20", "30", "40", "--window", "2"]) == 0
+    assert capsys.readouterr().out.splitlines()[2] == f"| {run} | CartPole-v1 | 7 | 3.0 | 6.5 | - |"  # not yet at 40
+    with open(os.path.join(run, "summary.json"), "w") as f:
+        json.dump({"steps": 40}, f)  # a finished run trained to 40 steps, after its last episode
+    assert plots.main([run, "--at", "40"]) == 0
+    assert capsys.readouterr().out.splitlines()[2] == f"| {run} | CartPole-v1 | 7 | 5.0 |"
+
+
 def test_ties_keep_the_file_order(tmp_path):
     run = fake_run(tmp_path / "r", [(5, 5, 0, 0, 16), (7, 7, 0, 3, 16)])
     assert list(plots.read_monitor(run)[1]) == [5, 7]

@@ -33,7 +33,8 @@ MUJOCO_A2C = {
 # OpenAI baselines' Atari A2C (Sec. IV-A's baseline): the Nature CNN shared by policy and value,
 # dense 512, TensorFlow's RMSProp, and the baselines defaults otherwise (16 envs x 5 steps, lr 7e-4,
 # entropy 0.01). With PyTorch's RMSProp the first updates collapsed the policy's entropy to 0.
-ATARI_A2C = {"arch": "shared", "hidden": (512,), "rms_tf_like": True}
+# 2.5M agent steps are 10M emulator frames (frame skip 4), the budget of docs/results.md's Atari table.
+ATARI_A2C = {"arch": "shared", "hidden": (512,), "rms_tf_like": True, "total_steps": 2_500_000}
 
 # Per-environment presets: applied by ``a2cer.preset_config`` and the CLI, any explicit flag overrides them.
 PRESETS: dict[str, dict] = {
@@ -46,8 +47,16 @@ PRESETS: dict[str, dict] = {
     # observation and reward normalisation). With observations only, our median was -129.6 at 1M.
     "MountainCar-v0": {"nenvs": 16, "ent_coef": 0.0, "norm_obs": True, "norm_reward": True},
     # Our tuning runs (docs/results.md; 3 seeds each of lr 1e-3, 2e-3 and 3e-3 with 8 envs): 8 envs,
-    # lr 3e-3 decayed linearly, no entropy bonus, observation normalisation (on for MuJoCo anyway).
-    "InvertedPendulum-v5": {"nenvs": 8, "lr": 3e-3, "lr_schedule": "linear", "ent_coef": 0.0, "norm_obs": True},
+    # lr 3e-3 decayed linearly over 300k steps (docs/results.md's budget), no entropy bonus, observation
+    # normalisation (on for MuJoCo anyway).
+    "InvertedPendulum-v5": {
+        "nenvs": 8,
+        "lr": 3e-3,
+        "lr_schedule": "linear",
+        "ent_coef": 0.0,
+        "norm_obs": True,
+        "total_steps": 300_000,
+    },
     # Hopper: log-std 0 and lr 1e-3. Our runs, seeds 1-3 at 1M, before the reward-scaling fix: the settings
     # above stood still on two seeds (999, 998: 1000 steps of the alive bonus); log-std 0 hopped on all three
     # but fell often (median 975); entropy 0.01 (Tianshou's) 883 and 898; 4 envs 985; log-std 0 with lr 1e-3
@@ -58,7 +67,7 @@ PRESETS: dict[str, dict] = {
     # runs, seeds 1-3 at 1M: median 1530 with 4 envs, 1327 with 16; seeds 1-5 after the fix: 1408 with 4.
     # Replay with V-trace collapses with 4 envs (4 of 5 seeds) and not with --nenvs 16 (0 of 10).
     "HalfCheetah-v5": {**MUJOCO_A2C, "nenvs": 4},
-    "Humanoid-v5": MUJOCO_A2C,
+    "Humanoid-v5": {**MUJOCO_A2C, "total_steps": 2_000_000},  # docs/results.md's budget
     # Atari: Breakout and BeamRider press FIRE after resets and lost lives, as baselines does (it also
     # does for Pong, which serves by itself; our Pong runs were made without).
     "PongNoFrameskip-v4": ATARI_A2C,

@@ -69,7 +69,8 @@ def read_monitor(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
         header = lines[1].split(",") if len(lines) > 1 else []
         if not lines[0].startswith("#") or not {"r", "step"} <= set(header):
             raise ValueError("not in the Monitor format: a #{...} line, then r,l,t,thread,step")
-        rows = np.loadtxt(lines[2:], delimiter=",", ndmin=2).reshape(-1, len(header))
+        body = lines[2:]  # no rows yet: empty arrays (np.loadtxt would warn)
+        rows = np.loadtxt(body, delimiter=",", ndmin=2).reshape(-1, len(header)) if body else np.zeros((0, len(header)))
     except (ValueError, IndexError) as e:
         raise RunDirError(f"{run_dir}: malformed monitor.csv ({e})") from None
     steps, returns = rows[:, header.index("step")], rows[:, header.index("r")]

@@ -204,6 +204,7 @@ def catch_stop_signals(cleanup: contextlib.ExitStack) -> dict:
 
 
 OUTPUTS = ("config.json", "monitor.csv", "progress.csv", "summary.json")  # and the checkpoint, --save
+DERIVED = ("curves.png",)  # made from OUTPUTS (plots.py's figure in the folder): --overwrite removes it too
 
 
 def output_paths(config) -> list[str]:
@@ -304,8 +305,8 @@ def already_finished(config, summary: dict) -> dict:
 
 
 def remove_outputs(config) -> None:
-    """--overwrite: remove the earlier run's outputs (called once every check has passed)."""
-    for p in output_paths(config):
+    """--overwrite: remove the earlier run's outputs and what was made from them (once every check has passed)."""
+    for p in output_paths(config) + [os.path.join(config.logdir, f) for f in DERIVED]:
         with contextlib.suppress(FileNotFoundError):
             os.remove(p)
 
@@ -440,7 +441,8 @@ def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: in
 def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, signal_name: str | None) -> dict:
     """Write summary.json for ``run`` (an ``a2cer.Run``) and say how it ended: solved or not, by the env's reward
     threshold. -> the summary."""
-    threshold = check_env_id(config.env).reward_threshold  # Gymnasium's: CartPole-v1 475, InvertedPendulum 950
+    # The report's threshold (plots.TABLE2_ENVS: MountainCar -120, Hopper 1000, ...), else Gymnasium's (or None).
+    threshold = plots.TABLE2_ENVS.get(config.env, (None, None, check_env_id(config.env).reward_threshold))[2]
     first = None
     if threshold is not None and episodes:
         steps, returns = plots.read_monitor(config.logdir)  # Sec. III-C: all threads' episodes in step order
@@ -464,8 +466,10 @@ def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, si
     }
     write_atomic(os.path.join(config.logdir, "summary.json"), json.dumps(summary, indent=2) + "\n")
     if not config.quiet or signal_name:  # how to go on is said even under --quiet
-        print(end_message(run.step, summary["seconds"], len(recent), mean, threshold, first, signal_name))
-        print(f"outputs in {config.logdir}; plot them with: {python()} plots.py {config.logdir}")
+        seconds = summary["seconds"] if summary["seconds_total"] is None else summary["seconds_total"]
+        print(end_message(run.step, seconds, len(recent), mean, threshold, first, signal_name))
+        plots_py = os.path.relpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py"))
+        print(f"outputs in {config.logdir}; plot them with: {python()} {plots_py} {config.logdir}")
         if signal_name:
             print(f"continue with: {python()} a2cer.py --resume {config.logdir}")
     return summary

@@ -7,6 +7,7 @@ import os
 import re
 import shutil
 import tempfile
+import warnings
 
 import numpy as np
 import pytest
@@ -56,6 +57,21 @@ def test_running_mean_at_a_step_counts_the_episodes_ended_by_then_and_marks_step
         json.dump({"steps": 40}, f)  # a finished run trained to 40 steps, after its last episode
     assert plots.main([run, "--at", "40"]) == 0
     assert capsys.readouterr().out.splitlines()[2] == f"| {run} | CartPole-v1 | 7 | 5.0 |"
+
+
+def test_a_run_without_finished_episodes_reads_as_empty_without_a_warning(tmp_path, capsys):
+    run = fake_run(tmp_path / "r", [])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # np.loadtxt warns on no rows
+        steps, returns = plots.read_monitor(run)
+    assert steps.shape == returns.shape == (0,)
+    assert plots.main([run, "-o", str(tmp_path / "f.png")]) == 2
+    assert capsys.readouterr().err.startswith("plots.py: error: no finished episodes")
+
+
+def test_each_preset_trains_its_table2_budget_by_default():
+    for env, (_, budget, _) in plots.TABLE2_ENVS.items():  # sweep.py --table2's default --total-steps
+        assert a2cer.resolve(a2cer.preset_config(env)).total_steps == budget, env
 
 
 def test_ties_keep_the_file_order(tmp_path):

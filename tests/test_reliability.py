@@ -1,5 +1,6 @@
 """Bad input, interruptions, resume, divergence: nothing a user did or suffered costs them a run."""
 
+import collections
 import json
 import multiprocessing
 import os
@@ -7,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import numpy as np
 import pytest
@@ -117,10 +119,45 @@ def test_resume_errors(finished_run, tmp_path):
 def test_overwrite_replaces_a_run(finished_run, tmp_path):
     logdir = tmp_path / "run"
     a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, quiet=True, logdir=str(logdir)))
+    (logdir / "curves.png").write_bytes(b"the old run's figure")  # plots.py's default output in the folder
     a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=800, quiet=True, logdir=str(logdir), overwrite=True))
     rows = (logdir / "progress.csv").read_text().splitlines()
     assert json.loads((logdir / "summary.json").read_text())["steps"] == 800
     assert rows[-1].startswith("800,") and len(rows) == 2  # header and the final row, nothing of the old run
+    assert not (logdir / "curves.png").exists()  # no figure of the old run beside the new one
+
+
+def finish_line(tmp_path, capsys, env, earlier_seconds):
+    """runs.finish for a run of ``env`` with no episode, resumed after ``earlier_seconds``: (summary, the end line)."""
+    config = a2cer.resolve(a2cer.preset_config(env, logdir=str(tmp_path / env)))
+    os.makedirs(config.logdir)
+    phases = dict.fromkeys(a2cer.PHASES, 0.0)
+    run = types.SimpleNamespace(step=40, update=1, seconds=phases, started=time.time(), earlier_seconds=earlier_seconds)
+    summary = runs.finish(config, run, 0, collections.deque(), runs.ProgressLine(40, True), None)
+    return summary, capsys.readouterr().out.splitlines()[0]
+
+
+@pytest.mark.parametrize(
+    "env, threshold",
+    [("CartPole-v1", 475.0), ("MountainCar-v0", -120.0), ("Hopper-v5", 1000.0), ("Acrobot-v1", -100.0)],
+)
+def test_a_run_is_judged_by_the_reports_threshold_else_gymnasiums(tmp_path, capsys, env, threshold):
+    # MountainCar's Gymnasium threshold is -110 and Hopper's 3800: docs/results.md and sweep.py use -120 and 1000.
+    assert finish_line(tmp_path, capsys, env, 0.0)[0]["threshold"] == threshold
+
+
+def test_the_end_line_of_a_resumed_run_gives_its_wall_time_over_all_parts(tmp_path, capsys):
+    summary, line = finish_line(tmp_path, capsys, "CartPole-v1", 100.0)
+    assert summary["seconds"] < 1 and "(100 s)" in line
+    summary, line = finish_line(tmp_path, capsys, "Acrobot-v1", float("nan"))  # an older checkpoint: this part's
+    assert summary["seconds_total"] is None and "(0 s)" in line
+
+
+def test_the_plot_hint_names_a_plots_py_that_exists_from_any_folder(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, logdir="run"))
+    hint = [line for line in capsys.readouterr().out.splitlines() if "plot them with" in line][0]
+    assert os.path.isfile(hint.split()[-2]) and hint.endswith(" run")
 
 
 def test_progress_rows_keep_step_counts_past_a_million_exact(tmp_path):

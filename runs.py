@@ -84,6 +84,14 @@ def run_info() -> dict:
     return info
 
 
+def earlier_parts(config_path: str) -> list[dict]:
+    """The run information (``run_info``, and where a part resumed) of every part config.json has recorded."""
+    with open(config_path) as f:
+        doc = json.load(f)
+    last = {k: v for k, v in doc.items() if k not in ("config", "preset", "earlier_parts")}
+    return [*doc.get("earlier_parts", []), last]
+
+
 class RunLog:
     """The CSV files of one run in ``logdir``, flushed as they are written; config.json at the start.
 
@@ -93,8 +101,11 @@ class RunLog:
 
     def __init__(self, config, preset: dict, resume_step: int | None = None):
         os.makedirs(config.logdir, exist_ok=True)
+        config_path = os.path.join(config.logdir, "config.json")
         doc = {"config": dataclasses.asdict(config), "preset": preset, **run_info()}
-        write_atomic(os.path.join(config.logdir, "config.json"), json.dumps(doc, indent=2) + "\n")
+        if resume_step is not None:  # this part's versions above; the earlier parts' are kept
+            doc.update(resumed_at_step=resume_step, earlier_parts=earlier_parts(config_path))
+        write_atomic(config_path, json.dumps(doc, indent=2) + "\n")
         monitor_path = os.path.join(config.logdir, "monitor.csv")
         progress_path = os.path.join(config.logdir, "progress.csv")
         self.kept_returns: list[float] = []

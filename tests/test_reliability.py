@@ -127,6 +127,22 @@ def test_overwrite_replaces_a_run(finished_run, tmp_path):
     assert not (logdir / "curves.png").exists()  # no figure of the old run beside the new one
 
 
+def test_a_resumed_run_keeps_the_run_information_of_its_earlier_parts(tmp_path, monkeypatch):
+    logdir = str(tmp_path / "run")
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, quiet=True, logdir=logdir))
+    first = json.loads((tmp_path / "run" / "config.json").read_text())
+    for steps, threads in ((800, "2"), (1200, "1")):  # two more parts, one of them with another BLAS count
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", threads)
+        stored = runs.stored_settings(logdir, {})
+        a2cer.train(a2cer.cli.config_from_dict(a2cer.Config, stored, resume=True, total_steps=steps))
+    doc = json.loads((tmp_path / "run" / "config.json").read_text())
+    parts = [*doc["earlier_parts"], doc]
+    assert parts[0] == {k: v for k, v in first.items() if k not in ("config", "preset")}
+    assert [p["blas_threads"]["OPENBLAS_NUM_THREADS"] for p in parts] == ["1", "2", "1"]
+    assert [p.get("resumed_at_step") for p in parts] == [None, 400, 800]
+
+
 def finish_line(tmp_path, capsys, env, earlier_seconds):
     """runs.finish for a run of ``env`` with no episode, resumed after ``earlier_seconds``: (summary, the end line)."""
     config = a2cer.resolve(a2cer.preset_config(env, logdir=str(tmp_path / env)))

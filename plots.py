@@ -110,16 +110,19 @@ def running_mean_at(steps: np.ndarray, returns: np.ndarray, at: float, window: i
 
 
 def steps_done(run_dir: str, steps: np.ndarray) -> int:
-    """Env steps a run has trained: summary.json's at its end, else (a run still going) its last episode's."""
+    """Env steps a run has trained, as far as its files show: its last episode's, or summary.json's if more
+    (the steps after the last episode of a finished part; a later part killed before its end writes none)."""
+    last = int(steps[-1]) if len(steps) else 0
     try:
         with open(os.path.join(run_dir, "summary.json")) as f:
-            return int(json.load(f)["steps"])
-    except (OSError, ValueError, KeyError):
-        return int(steps[-1]) if len(steps) else 0
+            return max(last, int(json.load(f)["steps"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return last
 
 
 def table_at(run_dirs: list[str], at: list[int], window: int = 100) -> str:
-    """A Markdown table: per run its env, seed and running mean at each step of ``at`` ("-": not trained that far)."""
+    """A Markdown table: per run its env, seed and running mean at each step of ``at`` ("-": not trained that
+    far; "none": no episode had ended by then)."""
     lines = ["| run | env | seed | " + " | ".join(f"at {a:,} steps" for a in at) + " |"]
     lines.append("|---" * (3 + len(at)) + "|")
     for d in run_dirs:
@@ -127,8 +130,8 @@ def table_at(run_dirs: list[str], at: list[int], window: int = 100) -> str:
         done = steps_done(d, steps)
         cells = []
         for a in at:
-            value = running_mean_at(steps, returns, a, window) if done >= a else None
-            cells.append("-" if value is None else f"{value:.1f}")
+            value = running_mean_at(steps, returns, a, window)
+            cells.append("-" if done < a else "none" if value is None else f"{value:.1f}")
         lines.append(f"| {d} | {config['env']} | {config['seed']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -391,6 +394,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--envs goes with --table2")
     if args.at and (args.table2 or args.out):
         parser.error("--at prints a table of run directories: no --table2, no --out")
+    if args.window < 1:
+        parser.error(f"--window takes a positive number of episodes, got {args.window}")
     if args.at and min(args.at) <= 0:
         parser.error(f"--at takes positive env steps, got {min(args.at)}")
     if bool(args.runs) == bool(args.table2):

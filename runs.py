@@ -3,9 +3,11 @@
 One run writes four files into its ``--logdir`` (and the checkpoint, ``model.npz`` by default):
 
     config.json    every setting, the preset applied, package versions, the BLAS thread count, git commit
+                   (and, once resumed, each earlier part's: ``earlier_parts``)
     monitor.csv    one row per finished episode: return r, length l, wall time t, thread, env step
     progress.csv   one row per --log-interval updates: PROGRESS_FIELDS
-    summary.json   written at the end: steps, episodes, the final running mean, seconds (by phase)
+    summary.json   written at the end: steps, episodes, the final running mean, the threshold (``solved_threshold``)
+                   and the first step at it, seconds of this part (by phase) and of all parts
 
 Every file is written so that a crash or a kill at any moment leaves a readable folder: whole files
 are written to a temporary name and renamed (``write_atomic``), CSV rows are flushed as they are
@@ -85,11 +87,15 @@ def run_info() -> dict:
 
 
 def earlier_parts(config_path: str) -> list[dict]:
-    """The run information (``run_info``, and where a part resumed) of every part config.json has recorded."""
-    with open(config_path) as f:
-        doc = json.load(f)
-    last = {k: v for k, v in doc.items() if k not in ("config", "preset", "earlier_parts")}
-    return [*doc.get("earlier_parts", []), last]
+    """The run information (``run_info``, and where a part resumed) of every part config.json has recorded
+    ([] when it is missing or unreadable: a resume from Python needs only the checkpoint)."""
+    try:
+        with open(config_path) as f:
+            doc = json.load(f)
+        last = {k: v for k, v in doc.items() if k not in ("config", "preset", "earlier_parts")}
+        return [*doc.get("earlier_parts", []), last]
+    except (OSError, ValueError, AttributeError, TypeError):
+        return []
 
 
 class RunLog:
@@ -452,8 +458,7 @@ def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: in
 def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, signal_name: str | None) -> dict:
     """Write summary.json for ``run`` (an ``a2cer.Run``) and say how it ended: solved or not, by the env's reward
     threshold. -> the summary."""
-    # The report's threshold (plots.TABLE2_ENVS: MountainCar -120, Hopper 1000, ...), else Gymnasium's (or None).
-    threshold = plots.TABLE2_ENVS.get(config.env, (None, None, check_env_id(config.env).reward_threshold))[2]
+    threshold = solved_threshold(config.env)
     first = None
     if threshold is not None and episodes:
         steps, returns = plots.read_monitor(config.logdir)  # Sec. III-C: all threads' episodes in step order
@@ -477,46 +482,60 @@ def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, si
     }
     write_atomic(os.path.join(config.logdir, "summary.json"), json.dumps(summary, indent=2) + "\n")
     if not config.quiet or signal_name:  # how to go on is said even under --quiet
-        seconds = summary["seconds"] if summary["seconds_total"] is None else summary["seconds_total"]
-        print(end_message(run.step, seconds, len(recent), mean, threshold, first, signal_name))
-        plots_py = os.path.relpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py"))
+        total = summary["seconds_total"]  # None: resumed from an older checkpoint, so this part's seconds alone
+        wall = f"{summary['seconds']:.0f} s, this part" if total is None else f"{total:.0f} s"
+        print(end_message(run.step, wall, len(recent), mean, threshold, first, signal_name))
+        plots_py = typed_path(os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py"))
         print(f"outputs in {config.logdir}; plot them with: {python()} {plots_py} {config.logdir}")
         if signal_name:
             print(f"continue with: {python()} a2cer.py --resume {config.logdir}")
     return summary
 
 
+def solved_threshold(env: str) -> float | None:
+    """The running mean that counts as solved: docs/results.md's (``plots.TABLE2_ENVS``: MountainCar -120, Hopper
+    1000, HalfCheetah 1500, Humanoid 400, where Gymnasium has -110, 3800, 4800, none), else Gymnasium's (or None)."""
+    if env in plots.TABLE2_ENVS:
+        return plots.TABLE2_ENVS[env][2]
+    return check_env_id(env).reward_threshold
+
+
+def typed_path(path: str) -> str:
+    """``path`` as the user would type it: relative inside the current folder, else absolute."""
+    here = os.path.relpath(path)
+    return here if not here.startswith("..") else os.path.abspath(path)
+
+
 def python() -> str:
     """This interpreter as the user would type it: ``.venv/bin/python`` inside the current folder, else its path."""
-    here = os.path.relpath(sys.executable)
-    return here if not here.startswith("..") else sys.executable
+    return typed_path(sys.executable)
 
 
 def end_message(
-    step: int, seconds: float, count: int, mean: float | None, threshold: float | None, first: float | None,
+    step: int, wall: str, count: int, mean: float | None, threshold: float | None, first: float | None,
     signal_name: str | None = None,
 ) -> str:  # fmt: skip
     """The line that says how a run ended: ``mean`` of the last ``count`` (at most 100) episodes against the
     env's reward ``threshold``, which the running mean first reached at step ``first``.
 
-    >>> end_message(400_000, 25.3, 100, 500.0, 475.0, 151_872)
+    >>> end_message(400_000, "25 s", 100, 500.0, 475.0, 151_872)
     'solved: running mean 500.0 >= 475 at step 400,000 (25 s), first at step 151,872'
-    >>> end_message(400_000, 25.3, 100, 9.4, 475.0, 245_160)
+    >>> end_message(400_000, "25 s", 100, 9.4, 475.0, 245_160)
     'not solved: running mean 9.4 < 475 at step 400,000 (25 s); it reached 475 at step 245,160, then fell'
-    >>> end_message(160, 0.1, 0, None, -110.0, None)
+    >>> end_message(160, "0 s", 0, None, -110.0, None)
     'done: 160 steps (0 s); no episode has finished yet: give more --total-steps'
-    >>> end_message(800, 0.1, 7, 21.3, 475.0, None)
+    >>> end_message(800, "0 s", 7, 21.3, 475.0, None)
     'done: 800 steps (0 s); mean return of the 7 episodes so far 21.3 (the metric needs 100)'
     """
     if signal_name:
-        head = f"stopped by {signal_name} at step {step:,} ({seconds:.0f} s): checkpoint written, logs flushed"
+        head = f"stopped by {signal_name} at step {step:,} ({wall}): checkpoint written, logs flushed"
         return head if mean is None else f"{head}; running mean {mean:.1f}"
     if mean is None:
-        return f"done: {step:,} steps ({seconds:.0f} s); no episode has finished yet: give more --total-steps"
+        return f"done: {step:,} steps ({wall}); no episode has finished yet: give more --total-steps"
     if count < 100:
         so_far = f"mean return of the {count} episodes so far {mean:.1f} (the metric needs 100)"
-        return f"done: {step:,} steps ({seconds:.0f} s); {so_far}"
-    at = f"at step {step:,} ({seconds:.0f} s)"
+        return f"done: {step:,} steps ({wall}); {so_far}"
+    at = f"at step {step:,} ({wall})"
     if threshold is None:
         return f"done: running mean of the last 100 episodes {mean:.1f} {at}"
     if mean >= threshold:

@@ -26,6 +26,7 @@ its run, which are written to the same layout as a local sweep's.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -41,6 +42,8 @@ from dataclasses import dataclass
 import numpy as np
 
 import plots
+import runs
+from envs import InputError
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -298,10 +301,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def threshold(args: argparse.Namespace) -> Callable[[str], float | None]:
-    """env -> the running mean that counts as solved: --threshold, else the env's in plots.TABLE2_ENVS."""
-    return lambda env: (
-        args.threshold if args.threshold is not None else plots.TABLE2_ENVS.get(env, (None, None, None))[2]
-    )
+    """env -> the running mean that counts as solved: --threshold, else a2cer.py's (``runs.solved_threshold``;
+    None for an env this installation cannot make, whose runs were made elsewhere)."""
+
+    def solved(env: str) -> float | None:
+        if args.threshold is not None:
+            return args.threshold
+        with contextlib.suppress(InputError):
+            return runs.solved_threshold(env)
+        return None
+
+    return solved
 
 
 def main(argv: list[str] | None = None) -> int:

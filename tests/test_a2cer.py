@@ -515,6 +515,7 @@ def test_each_paper_env_resolves_to_its_preset(env):
 
 # Settings each preset must give, from the sources named in cli.PRESETS (RL Zoo, Tianshou, baselines, our tuning).
 MUJOCO = {"gae_lambda": 0.95, "lr_schedule": "linear", "norm_obs": True, "norm_reward": True, "ent_coef": 0.0}
+ATARI = {"arch": "shared", "hidden": (512,), "rms_tf_like": True, "total_steps": 2_500_000}  # 10M frames
 EXPECTED_PRESETS = {
     "CartPole-v1": {
         "nenvs": 8,
@@ -526,13 +527,20 @@ EXPECTED_PRESETS = {
         "norm_obs": False,
     },
     "MountainCar-v0": {"nenvs": 16, "ent_coef": 0.0, "norm_obs": True, "norm_reward": True},
-    "InvertedPendulum-v5": {"nenvs": 8, "lr": 3e-3, "lr_schedule": "linear", "ent_coef": 0.0, "norm_obs": True},
-    "Hopper-v5": {**MUJOCO, "log_std_init": 0.0, "lr": 1e-3, "nenvs": 16},
-    "HalfCheetah-v5": {**MUJOCO, "log_std_init": -0.5, "nenvs": 4},
-    "Humanoid-v5": {**MUJOCO, "log_std_init": -0.5, "nenvs": 16},
-    "PongNoFrameskip-v4": {"arch": "shared", "hidden": (512,), "rms_tf_like": True, "fire_reset": False},
-    "BreakoutNoFrameskip-v4": {"arch": "shared", "hidden": (512,), "rms_tf_like": True, "fire_reset": True},
-    "BeamRiderNoFrameskip-v4": {"arch": "shared", "hidden": (512,), "rms_tf_like": True, "fire_reset": True},
+    "InvertedPendulum-v5": {
+        "nenvs": 8,
+        "lr": 3e-3,
+        "lr_schedule": "linear",
+        "ent_coef": 0.0,
+        "norm_obs": True,
+        "total_steps": 300_000,
+    },
+    "Hopper-v5": {**MUJOCO, "log_std_init": 0.0, "lr": 1e-3, "nenvs": 16, "total_steps": 1_000_000},
+    "HalfCheetah-v5": {**MUJOCO, "log_std_init": -0.5, "nenvs": 4, "total_steps": 1_000_000},
+    "Humanoid-v5": {**MUJOCO, "log_std_init": -0.5, "nenvs": 16, "total_steps": 2_000_000},
+    "PongNoFrameskip-v4": {**ATARI, "fire_reset": False},
+    "BreakoutNoFrameskip-v4": {**ATARI, "fire_reset": True},
+    "BeamRiderNoFrameskip-v4": {**ATARI, "fire_reset": True},
 }
 
 # OpenAI baselines' a2c.learn() defaults (baselines/a2c/a2c.py), with its default MLP for vector observations
@@ -570,6 +578,7 @@ def test_a_config_made_without_its_preset_records_none(tmp_path):
 def test_preset_paper_on_atari_keeps_the_cnn_and_fire():
     config = a2cer.preset_config("BreakoutNoFrameskip-v4", preset="paper")
     assert (config.hidden, config.arch, config.lr_schedule, config.fire_reset) == ((512,), "shared", "linear", True)
+    assert config.total_steps == a2cer.Config.total_steps  # not the env preset's 2.5M: the lr decays over 1M
 
 
 def test_presets_cover_the_papers_envs():

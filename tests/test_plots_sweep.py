@@ -55,7 +55,11 @@ def test_running_mean_at_a_step_counts_the_episodes_ended_by_then_and_marks_step
     assert capsys.readouterr().out.splitlines()[2] == f"| {run} | CartPole-v1 | 7 | 3.0 | 6.5 | - |"  # not yet at 40
     with open(os.path.join(run, "summary.json"), "w") as f:
         json.dump({"steps": 40}, f)  # a finished run trained to 40 steps, after its last episode
-    assert plots.main([run, "--at", "40"]) == 0
+    assert plots.main([run, "--at", "5", "40"]) == 0
+    assert capsys.readouterr().out.splitlines()[2] == f"| {run} | CartPole-v1 | 7 | none | 5.0 |"  # none ended by 5
+    with open(os.path.join(run, "summary.json"), "w") as f:
+        json.dump({"steps": 20}, f)  # an earlier part's summary, the later part killed: its episodes still count
+    assert plots.main([run, "--at", "30"]) == 0
     assert capsys.readouterr().out.splitlines()[2] == f"| {run} | CartPole-v1 | 7 | 5.0 |"
 
 
@@ -415,6 +419,11 @@ def test_wall_time_is_the_whole_run_over_its_resumed_parts(tmp_path):
         os.makedirs(tmp_path / name)
         (tmp_path / name / "summary.json").write_text(json.dumps(summary))
         np.testing.assert_equal(sweep.wall_seconds(str(tmp_path / name)), wall)
+
+
+def test_sweep_thresholds_are_the_runs_own():
+    thresholds = sweep.threshold(sweep.parse_args(["--out", "o", "--env", "x", "--setting", "", "--total-steps", "1"]))
+    assert [thresholds(e) for e in ("MountainCar-v0", "Acrobot-v1", "NoSuchEnv-v0")] == [-120.0, -100.0, None]
 
 
 def test_collapse_is_half_the_best_or_twice_a_negative_best():

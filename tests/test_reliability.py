@@ -141,6 +141,10 @@ def test_a_resumed_run_keeps_the_run_information_of_its_earlier_parts(tmp_path, 
     assert parts[0] == {k: v for k, v in first.items() if k not in ("config", "preset")}
     assert [p["blas_threads"]["OPENBLAS_NUM_THREADS"] for p in parts] == ["1", "2", "1"]
     assert [p.get("resumed_at_step") for p in parts] == [None, 400, 800]
+    (tmp_path / "run" / "config.json").write_text("{")  # from Python a resume needs only the checkpoint
+    stored["total_steps"] = 1600
+    assert a2cer.train(a2cer.cli.config_from_dict(a2cer.Config, stored, resume=True))["steps"] == 1600
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["earlier_parts"] == []
 
 
 def finish_line(tmp_path, capsys, env, earlier_seconds):
@@ -166,14 +170,15 @@ def test_the_end_line_of_a_resumed_run_gives_its_wall_time_over_all_parts(tmp_pa
     summary, line = finish_line(tmp_path, capsys, "CartPole-v1", 100.0)
     assert summary["seconds"] < 1 and "(100 s)" in line
     summary, line = finish_line(tmp_path, capsys, "Acrobot-v1", float("nan"))  # an older checkpoint: this part's
-    assert summary["seconds_total"] is None and "(0 s)" in line
+    assert summary["seconds_total"] is None and "(0 s, this part)" in line
 
 
 def test_the_plot_hint_names_a_plots_py_that_exists_from_any_folder(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, logdir="run"))
     hint = [line for line in capsys.readouterr().out.splitlines() if "plot them with" in line][0]
-    assert os.path.isfile(hint.split()[-2]) and hint.endswith(" run")
+    plots_py = hint.split()[-2]
+    assert os.path.isfile(plots_py) and os.path.isabs(plots_py) and hint.endswith(" run")  # not ../../.. from here
 
 
 def test_progress_rows_keep_step_counts_past_a_million_exact(tmp_path):

@@ -322,9 +322,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.summary:  # a look at a sweep in progress: the finished runs only, summary.md left as it is
         print(summarise([job for job in all_jobs if job not in jobs], threshold(args), args.window))
         return 0
-    runs = run_ray(jobs, args.ray) if args.ray else run_local(jobs, args.workers)
+    outcomes = run_ray(jobs, args.ray) if args.ray else run_local(jobs, args.workers)
     t0, failed = time.time(), []
-    for i, (job, rc, files) in enumerate(runs, 1):
+    for i, (job, rc, files) in enumerate(outcomes, 1):
         store(job.run_dir, with_real_paths(files, job.run_dir))
         status = "ok" if rc == 0 else f"FAILED (exit {rc}, see {job.run_dir}/stdout.log)"
         failed += [job.run_dir] if rc != 0 else []

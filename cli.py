@@ -109,9 +109,11 @@ def preset_settings(env: str, preset: str) -> dict:
     >>> preset_settings("PongNoFrameskip-v4", "paper")["hidden"], preset_settings("Hopper-v5", "none")
     ((512,), {})
     """
+    if preset == "paper" and not is_atari(env):
+        return PAPER
     if preset == "paper":  # on Atari the CNN and FIRE of the env's preset, but not its budget: a2cer's default
-        atari = {k: v for k, v in PRESETS.get(env, {}).items() if k != "total_steps"}
-        return {**atari, **PAPER, "hidden": (512,)} if is_atari(env) else PAPER
+        cnn = {k: v for k, v in PRESETS.get(env, {}).items() if k != "total_steps"}
+        return {**cnn, **PAPER, "hidden": (512,)}
     return PRESETS.get(env, {}) if preset == "env" else {}
 
 

@@ -104,9 +104,9 @@ def steps_to_threshold(steps: np.ndarray, returns: np.ndarray, threshold: float,
 
 
 def running_mean_at(steps: np.ndarray, returns: np.ndarray, at: float, window: int = 100) -> float | None:
-    """The mean of the last ``window`` episodes that ended by env step ``at`` (fewer at the start; None: none had)."""
+    """``running_mean`` at env step ``at``: over the last ``window`` episodes that ended by then (None: none had)."""
     ended = int(np.searchsorted(steps, at, side="right"))
-    return float(np.mean(returns[max(0, ended - window) : ended])) if ended else None
+    return float(running_mean(returns[:ended], window)[-1]) if ended else None
 
 
 def steps_done(run_dir: str, steps: np.ndarray) -> int:

@@ -485,8 +485,7 @@ def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, si
         total = summary["seconds_total"]  # None: resumed from an older checkpoint, so this part's seconds alone
         wall = f"{summary['seconds']:.0f} s, this part" if total is None else f"{total:.0f} s"
         print(end_message(run.step, wall, len(recent), mean, threshold, first, signal_name))
-        plots_py = typed_path(os.path.join(os.path.dirname(os.path.abspath(__file__)), "plots.py"))
-        print(f"outputs in {config.logdir}; plot them with: {python()} {plots_py} {config.logdir}")
+        print(f"outputs in {config.logdir}; plot them with: {python()} {typed_path(plots.__file__)} {config.logdir}")
         if signal_name:
             print(f"continue with: {python()} a2cer.py --resume {config.logdir}")
     return summary

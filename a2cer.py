@@ -6,16 +6,17 @@
 The N "threads" of Algorithm 1 are the N members of a synchronous vector env (``envs.py``); they share
 one network (``nets.py``), so "synchronize thread-specific parameters" is implicit. Each update:
 
-1. every thread acts for ``t_max`` (``--nsteps``) steps                       -> ``collect``
-2. R <- V(s_t) (0 at a terminal), R <- r_i + gamma R backwards               -> ``nstep_returns``
+1. every thread acts for ``t_max`` (``--nsteps``) steps, in lock-step: a trajectory may run on into the
+   next episode, where Algorithm 1 stops at the terminal (the done flags cut R) -> ``collect``
+2. R <- V(s_t) (0 at a terminal), R <- r_i + gamma R backwards, before step 3:
+   the buffer stores each trajectory with its returns (Sec. III-B)            -> ``nstep_returns``
 3. "Add the trajectory into replay buffer"; the latest trajectory plus
    ``--sample`` past ones per thread form the minibatch (Sec. III-B)          -> ``minibatch``, ``replay.py``
-4. the policy and value gradients of Algorithm 1 over the whole minibatch,
+4. the policy and value gradients of Algorithm 1, averaged over the minibatch's steps,
    one RMSProp step ("Replay the mini-batch and update the network")         -> ``learn``
 
 ``train`` is the loop around them (``train(preset_config("CartPole-v1", total_steps=20_000))`` from Python).
-Beside this file: the run's files and checkpoints (``runs.py``), presets, checks and ``--help`` (``cli.py``),
-and running a trained policy (``evaluation.py``).
+Beside it: run files, checkpoints (``runs.py``); presets, checks, ``--help`` (``cli.py``); ``evaluation.py``.
 """
 
 from __future__ import annotations
@@ -36,7 +37,6 @@ import signal
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -49,7 +49,7 @@ from envs import Envs, InputError, is_atari, is_mujoco
 from replay import ReplayBuffer, Trajectories
 
 
-@dataclass
+@dataclasses.dataclass
 class Config:
     """Every setting of a run, in --help's order; each field is a flag (``total_steps`` -> ``--total-steps``)."""
 
@@ -70,7 +70,7 @@ class Config:
     max_grad_norm: float = 0.5
     """Global gradient-norm clipping limit."""
     seed: int = 1
-    """Seed of the network, the action sampling, replay sampling and the environments (member i: seed + i)."""
+    """Seed of the network, the action and replay sampling, the envs (member i: seed + i; a resume: + update)."""
     buffer: int = 0
     """Replay buffer size: past trajectories kept per thread (Sec. III-B). 0 is the A2C baseline."""
     sample: int = 0
@@ -194,7 +194,7 @@ def vtrace(
 
     log_ratio = log pi(a|s) - log mu(a|s): (..., T). -> (v_s (..., T), advantages (..., T), rho (..., T)).
     """
-    rho = np.minimum(1.0, np.exp(log_ratio))  # rho_t = c_t = min(1, pi/mu)
+    rho = np.minimum(1.0, np.exp(log_ratio))  # rho_t = min(1, pi/mu); c_t = lam rho_t below
     done = terminated | truncated
     next_values = np.where(terminated, 0.0, values[..., 1:])  # V(x_{t+1}); V(final obs) on truncation
     deltas = rho * (rewards + gamma * next_values - values[..., :-1])
@@ -285,8 +285,8 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
     """The gradients of Algorithm 1 over the whole minibatch and one RMSProp step with clipping.
 
     Targets: the stored returns (``--correction none``, as the paper); V-trace targets and importance weights
-    from the current network (``vtrace``); or Algorithm 1's returns recomputed from the stored rewards with
-    the current critic, R <- V(s_t), R <- r_i + gamma R, no weights (``recompute``: a stale bootstrap
+    from the current network (``vtrace``); or the returns of ``nstep_returns`` recomputed from the stored
+    rewards with the current critic, no weights (``recompute``: a stale bootstrap
     refreshed, the behaviour policy's actions kept). Autoreset steps are left out.
     """
     obs = envs.normalize_obs(batch.obs)  # (N, M, T + 1, *obs_shape)
@@ -294,12 +294,12 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
     if config.correction == "vtrace":
         # A second forward pass, over every row (s_T too); the loss runs its own over the valid rows (one shared
         # pass was 5% faster but rounds rows differently, so it would not repeat recorded runs bit for bit).
-        n, m, t1 = obs.shape[:3]
-        head, values = model.forward(obs.reshape(-1, *envs.obs_shape))
-        head = head.reshape(n, m, t1, -1)[:, :, :-1].reshape(n * m * (t1 - 1), -1)
-        logp = model.dist(head).log_prob(batch.actions.reshape(n * m * (t1 - 1), *batch.actions.shape[3:]))
-        log_ratio = logp.reshape(n, m, t1 - 1) - batch.logp
-        done, values = (batch.terminated, batch.truncated), values.reshape(n, m, t1)
+        n, m, t = batch.rewards.shape
+        head, values = model.forward(obs.reshape(-1, *envs.obs_shape))  # (N M (T + 1), A), (N M (T + 1),)
+        head = head.reshape(n, m, t + 1, -1)[:, :, :-1].reshape(n * m * t, -1)  # (N M T, A): s_T dropped
+        logp = model.dist(head).log_prob(batch.actions.reshape(n * m * t, *batch.actions.shape[3:]))  # (N M T,)
+        log_ratio = logp.reshape(n, m, t) - batch.logp  # (N, M, T): log pi - log mu
+        values, done = values.reshape(n, m, t + 1), (batch.terminated, batch.truncated)  # (N, M, T + 1)
         returns, advantages, weights = vtrace(batch.rewards, values, *done, log_ratio, config.gamma, config.gae_lambda)
     elif config.correction == "recompute":
         values = model.value(obs.reshape(-1, *envs.obs_shape)).reshape(obs.shape[:3])  # (N, M, T + 1): V today
@@ -346,7 +346,7 @@ def make_optimizer(model: nets.ActorCritic, config: Config) -> nets.RMSProp:
 PHASES = ("acting", "env stepping", "replay sampling", "learning")  # where update_once spends its time
 
 
-@dataclass
+@dataclasses.dataclass
 class Run:
     """What Algorithm 1's loop carries from one update to the next (made by ``start_run``)."""
 
@@ -442,7 +442,7 @@ def train(config: Config) -> dict:
         cleanup.callback(progress.done)
         if not config.quiet:
             runs.print_start(config, cli.as_flags(preset), run.replay, run.step)
-        recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C: mean of the last 100 episodes
+        recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C's running average: last 100
         stop = runs.catch_stop_signals(cleanup)  # SIGINT, SIGTERM, SIGHUP: stop after this update, checkpointed
         while run.update < run.n_updates and stop["signal"] is None:  # Algorithm 1: for T < T_max
             try:

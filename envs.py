@@ -11,8 +11,9 @@ Autoreset mode: NEXT_STEP, Gymnasium 1.x's default and the only mode of its NumP
 step in which member i terminated or was truncated, the observation returned is that episode's final
 observation; member i's *next* step ignores its action and returns the first observation of a new
 episode with reward 0. ``Envs.step`` reports such steps in ``StepResult.reset_step`` and the trainer
-never trains on them. In exchange the final observation is always the rollout's next row, so on a
-truncation the bootstrap value V(final obs) is the value the policy computed while acting.
+never trains on them (``Envs`` refuses a vector env in another mode). In exchange the final observation
+is always the rollout's next row, so on a truncation the bootstrap V(final obs) is the critic's value of a
+row the trainer already holds (from the acting pass with a shared trunk, the batched value pass otherwise).
 
 Normalisation is done here rather than with Gymnasium's ``NormalizeObservation`` wrapper so that the
 trainer (and the replay buffer) keep the raw observations and normalise them at use with the current
@@ -254,6 +255,9 @@ class Envs:
     ):
         self.env_id = env_id
         self.env = make_vector_env(env_id, num_envs, workers, fire_reset)
+        if (mode := self.env.metadata.get("autoreset_mode")) != gym.vector.AutoresetMode.NEXT_STEP:
+            self.env.close()  # step() reads a NEXT_STEP reset row after every episode end (module docstring)
+            raise InputError(f"{env_id}'s vector env autoresets in mode {mode}; the trainer needs NEXT_STEP")
         self.num_envs = num_envs
         self.seed = seed
         obs_space, act_space = self.env.single_observation_space, self.env.single_action_space

@@ -64,8 +64,8 @@ class Linear:
         np.add.reduce(dout, axis=0, out=self.grads["b"])  # (n_out,): the sum over the batch, as np.sum
         if not self.input_grad:
             return None
-        if self.params["W"].shape[1] == 1:  # one output (the value head): dout @ W^T is an outer product, and
-            return dout * self.params["W"].T + 0.0  # matmul's loop for it is 3x slower; + 0.0: its +0 for a zero
+        if self.params["W"].shape[1] == 1:  # the value head: an outer product, where matmul's loop is 3x slower
+            return dout * self.params["W"].T + 0.0  # + 0.0 makes a -0.0 matmul's +0.0: the same bits either way
         return dout @ self.params["W"].T  # (B, n_in)
 
 

@@ -25,10 +25,11 @@ import sys
 
 import numpy as np
 
-# The settings of the paper's Table II (Sec. IV-B), for ``sweep.py --table2`` and ``plots.py --table2``.
+# The settings of our Table II runs (Sec. IV-B), for ``sweep.py --table2`` and ``plots.py --table2``.
 # Column (A) varies the buffer size at a fixed sample size, (B) the sample size at a fixed buffer size,
 # (C) compares prioritised with uniform sampling at that buffer and sample; each panel has the baseline.
-# InvertedPendulum uses the classic grid, as in the paper's figure.
+# Each grid holds every size the paper's panels show for its envs (some panels show fewer); the fixed
+# sizes and the budgets (about 100x below the paper's axes) are ours: the paper does not state them.
 TABLE2_GRIDS = {
     "classic": {"buffers": (5, 10, 20, 50, 100), "sample": 5, "samples": (5, 10, 20), "buffer": 20},
     "mujoco": {"buffers": (2, 5, 10), "sample": 2, "samples": (2, 5), "buffer": 10},

@@ -12,8 +12,8 @@ a local run stopped before its end, or asked for more steps, goes on from its la
 --resume``), so an interrupted sweep resumes where it stopped, long runs included. ``--table2`` runs the
 settings of the paper's Table II (``plots.TABLE2_GRIDS``) for each environment. The summary gives, per
 setting, how many seeds end at the threshold, the median steps to it over the seeds that reached it (the
-paper's Sec. III-C metric, running mean of the last 100 episodes), the median and worst final running mean,
-the seeds that collapsed (ended below half of their own best running mean) and the median wall time of a
+paper's Sec. III-C metric, a running average: ours over the last 100 episodes), the median and worst final
+running mean, the seeds that collapsed (ended below half of their own best running mean) and the median wall time of a
 run (all its parts, for a resumed one); it is also written to ``OUT/summary.md``, beside the tables of earlier
 sweeps into OUT for other envs and settings. The same command with
 ``--summary`` prints it for the runs finished so far and runs nothing (a look at a sweep in progress).

@@ -142,6 +142,18 @@ def test_vtrace_off_policy_by_hand():
     np.testing.assert_allclose(rho, [0.5, 1.0])
 
 
+def test_vtrace_clips_the_trace_coefficient_as_well_as_rho():
+    # Three steps, no episode end, gamma .5: pi/mu = 2 at step 0 (rho_0 = c_0 = 1, not 2), 0.5 at step 1.
+    rewards, values = np.array([1.0, 0.0, 2.0]), np.array([0.0, 1.0, 3.0, 2.0])
+    vs, _, rho = vtrace(rewards, values, np.array([F, F, F]), np.array([F, F, F]), np.log([2.0, 0.5, 1.0]), 0.5)
+    d0, d1, d2 = 1 + 0.5 * 1 - 0, 0.5 * (0 + 0.5 * 3 - 1), 2 + 0.5 * 2 - 3  # rho_t (r_t + gamma V_{t+1} - V_t)
+    v2 = 3 + d2
+    v1 = 1 + d1 + 0.5 * 0.5 * (v2 - 3)  # c_1 = 0.5
+    v0 = 0 + d0 + 0.5 * 1.0 * (v1 - 1)  # c_0 = min(1, 2) = 1
+    np.testing.assert_allclose(vs, [v0, v1, v2], rtol=1e-12)
+    np.testing.assert_array_equal(rho, [1.0, 0.5, 1.0])
+
+
 # --- The replay buffer (Sec. III-B) ------------------------------------------------------------
 
 
@@ -195,6 +207,21 @@ def test_replay_gives_all_while_fewer_are_stored(cartpole):
         buf.add(tagged(cartpole, 3, 2, tag))
     tags, _ = ids(buf.sample(5, np.random.default_rng(0), True, 1.0))
     assert tags.shape == (3, 3) and all(sorted(row) == [0, 1, 2] for row in tags.tolist())
+
+
+def test_replay_state_round_trips_and_refuses_another_shape(cartpole):
+    buf = ReplayBuffer(4, 3, 2, cartpole)
+    for tag in range(6):  # wrapped around: pos 2, size 4
+        buf.add(tagged(cartpole, 3, 2, tag, first_return=float(tag)))
+    restored = ReplayBuffer(4, 3, 2, cartpole)
+    restored.load_state_dict(buf.state_dict())
+    assert (restored.pos, restored.size) == (buf.pos, buf.size) == (2, 4)
+    for k, v in buf.data.arrays().items():
+        np.testing.assert_array_equal(getattr(restored.data, k), v, err_msg=k)
+    rng_a, rng_b = np.random.default_rng(9), np.random.default_rng(9)
+    assert (ids(buf.sample(2, rng_a, True, 1.0))[0] == ids(restored.sample(2, rng_b, True, 1.0))[0]).all()
+    with pytest.raises(a2cer.InputError, match="does not fit this run"):
+        ReplayBuffer(5, 3, 2, cartpole).load_state_dict(buf.state_dict())
 
 
 def sample_frequencies(buf, temperature, draws=20000):
@@ -274,6 +301,21 @@ def test_minibatch_always_holds_the_latest_trajectory_first(cartpole):
         assert tags.shape[1] == 1 + min(tag, 2)
         assert (tags[:, 1:] < tag).all() and (tags[:, 1:] >= tag - 3).all()  # past ones, from the last 3
     assert a2cer.minibatch(latest, None, rng, Config()) is latest  # --buffer 0: on-policy A2C
+
+
+def test_minibatch_samples_by_priority_when_asked(cartpole):
+    # Past first returns G = 0, 100, 0: at temperature 0.01 the softmax picks G = 100 every time; uniformly
+    # it is picked about a third of the time.
+    rng, picked = np.random.default_rng(0), {True: [], False: []}
+    for prioritized in (True, False):
+        config = Config(buffer=3, sample=1, prioritized=prioritized, temperature=0.01)
+        for _ in range(30):
+            buf = ReplayBuffer(3, 3, 2, cartpole)
+            for tag, g in enumerate([0.0, 100.0, 0.0]):
+                buf.add(tagged(cartpole, 3, 2, tag, first_return=g))
+            picked[prioritized] += ids(a2cer.minibatch(tagged(cartpole, 3, 2, 9), buf, rng, config))[0][:, 1].tolist()
+    assert picked[True] == [1] * 90
+    assert 15 < picked[False].count(1) < 45  # 90 uniform draws of 3: 30 expected, sd 4.5
 
 
 # --- Environments: NEXT_STEP autoreset, truncation, clipping -----------------------------------
@@ -695,13 +737,14 @@ def test_a_mujoco_gif_renders_without_a_display(tmp_path):
 # --- Corrections of replayed data: on-policy each is the paper's A2C update ------------------------------
 
 
+@pytest.mark.parametrize("arch", ["separate", "shared"])  # shared: collect's own V(s_T) (the Atari path)
 @pytest.mark.parametrize("correction, lam", [("vtrace", 1.0), ("recompute", 1.0), ("recompute", 0.9)])
-def test_on_policy_every_correction_is_the_papers_update(correction, lam):
+def test_on_policy_every_correction_is_the_papers_update(correction, lam, arch):
     # A freshly collected segment and no replay: the behaviour policy and the critic are today's, so the
     # corrected update must be the uncorrected one (float64, to tell a real difference from rounding).
     # V-trace with lam < 1 matches only in its targets (tested above): IMPALA's policy term uses
     # r_s + gamma v_{s+1} - V(x_s), not the GAE advantage.
-    config = a2cer.preset_config("CartPole-v1", nenvs=4, dtype="float64", ent_coef=0.01, gae_lambda=lam)
+    config = a2cer.preset_config("CartPole-v1", nenvs=4, dtype="float64", ent_coef=0.01, gae_lambda=lam, arch=arch)
     params = []
     for target in ("none", correction):
         rng = np.random.default_rng(3)
@@ -713,6 +756,80 @@ def test_on_policy_every_correction_is_the_papers_update(correction, lam):
         params.append(model.flat_params.copy())
         envs.close()
     np.testing.assert_allclose(params[1], params[0], rtol=0, atol=1e-12)
+
+
+def loss_calls(monkeypatch):
+    """Record the arguments of every nets.a2c_loss call (the loss itself still runs)."""
+    calls, real_loss = [], nets.a2c_loss
+
+    def recording(model, obs, actions, returns, **kw):
+        calls.append({"returns": returns.copy(), **kw})
+        return real_loss(model, obs, actions, returns, **kw)
+
+    monkeypatch.setattr(nets, "a2c_loss", recording)
+    return calls
+
+
+def collected(config, nenvs=4, nsteps=8):
+    """A freshly collected segment: (envs, model, seg)."""
+    rng = np.random.default_rng(3)
+    envs, model = a2cer.build(config, rng)
+    seg = Trajectories.zeros(nenvs, 1, nsteps, envs)
+    a2cer.collect(envs, model, rng, envs.reset(), seg, 0, config)
+    return envs, model, seg
+
+
+def test_vtrace_in_learn_weights_by_the_current_over_the_behaviour_policy(monkeypatch):
+    # A behaviour policy e times likelier than the current one on every stored action: rho = exp(-1).
+    # On-policy with lam .9 the targets are the lambda-returns of today's critic (the --gae-lambda passed on).
+    config = a2cer.preset_config("CartPole-v1", nenvs=4, dtype="float64", correction="vtrace", gae_lambda=0.9)
+    calls = loss_calls(monkeypatch)
+    envs, model, seg = collected(config)
+    on_policy = Trajectories(**{k: v.copy() for k, v in seg.arrays().items()})
+    seg.logp += 1.0
+    a2cer.learn(model, a2cer.make_optimizer(model, dataclasses.replace(config, lr=0.0)), envs, seg, config)  # no step
+    np.testing.assert_allclose(calls[0]["weights"], np.exp(-1.0), rtol=1e-12)
+    values = model.value(envs.normalize_obs(on_policy.obs).reshape(-1, 4)).reshape(4, 1, 9)  # (N, M, T + 1)
+    a2cer.learn(model, a2cer.make_optimizer(model, config), envs, on_policy, config)
+    lam_returns = nstep_returns(on_policy.rewards, values, on_policy.terminated, on_policy.truncated, 0.99, 0.9)
+    np.testing.assert_allclose(calls[1]["returns"], lam_returns[on_policy.valid], rtol=1e-12)
+    envs.close()
+
+
+def test_learn_passes_the_configs_loss_weights(monkeypatch):
+    config = a2cer.preset_config("CartPole-v1", nenvs=4, vf_coef=0.3, ent_coef=0.02)
+    calls = loss_calls(monkeypatch)
+    envs, model, seg = collected(config)
+    a2cer.learn(model, a2cer.make_optimizer(model, config), envs, seg, config)
+    assert (calls[0]["vf_coef"], calls[0]["ent_coef"]) == (0.3, 0.02)
+    envs.close()
+
+
+def test_collect_marks_exactly_the_steps_after_an_episode_end_as_autoreset_rows():
+    config = a2cer.preset_config("CartPole-v1", nenvs=4)
+    envs, _, seg = collected(config, nsteps=80)  # a random policy: CartPole episodes of about 20 steps
+    done = (seg.terminated | seg.truncated)[:, 0]  # (N, T)
+    assert done[:, :-1].sum() >= 8
+    np.testing.assert_array_equal(seg.valid[:, 0, 1:], ~done[:, :-1])  # the NEXT_STEP row after each end
+    assert seg.valid[:, 0, 0].all()  # the first step after reset() is a real one
+    assert (seg.rewards[:, 0, 1:][done[:, :-1]] == 0).all()
+    envs.close()
+
+
+def test_a_resume_restores_the_generator_and_the_replay_buffer(tmp_path):
+    config = a2cer.preset_config("CartPole-v1", buffer=4, sample=2, total_steps=4000, logdir=str(tmp_path), quiet=True)
+    a2cer.train(config)
+    run = a2cer.start_run(a2cer.resolve(dataclasses.replace(config, resume=True, total_steps=8000)))
+    try:
+        with np.load(tmp_path / "model.npz") as data:
+            assert run.rng.bit_generator.state == json.loads(str(data["rng"]))
+            assert (run.step, run.update) == (4000, 100) and run.replay.size == 4
+            for k, v in run.replay.data.arrays().items():
+                np.testing.assert_array_equal(v, data[f"replay/{k}"], err_msg=k)
+            assert run.replay.pos == int(data["replay/pos_size"][0])
+            assert run.replay.data.rewards.any()  # a filled buffer, not the zeros of a fresh one
+    finally:
+        run.envs.close()
 
 
 def test_recompute_moves_the_target_by_the_critics_change_at_the_bootstrap(monkeypatch):

@@ -57,10 +57,12 @@ def test_a_lost_life_is_terminal_only_for_training_and_the_game_goes_on(training
     env.reset()
     start_lives = int(env.lives[0])
     rng = np.random.default_rng(0)
+    lost = False
     for _ in range(2000):
         step = env.step(rng.integers(0, 4, 1))
-        if (training and step.terminated[0]) or (not training and env.env.envs[0].unwrapped.ale.lives() < start_lives):
+        if lost := (training and step.terminated[0]) or env.env.envs[0].unwrapped.ale.lives() < start_lives:
             break
+    assert lost  # a life was lost within the 2000 steps (else the checks below would hold trivially)
     assert start_lives == 5 and not step.truncated[0] and step.episodes == []  # the game is not over
     assert step.terminated[0] == training  # terminal for the returns while training, not at evaluation
     after = env.step(np.array([1]))

@@ -1,7 +1,10 @@
 """envs.py: observation normalisation and return-based reward scaling, against formulas written out."""
 
+import gymnasium as gym
 import numpy as np
+import pytest
 
+import envs
 from envs import Envs
 
 
@@ -57,3 +60,20 @@ def test_normalize_obs_is_the_clipped_z_score_of_the_running_statistics():
     assert envs.normalize_obs(obs)[1, 0] == 10.0 and envs.normalize_obs(obs)[1, 2] == -10.0
     assert Envs("CartPole-v1", 1, seed=0).normalize_obs(obs) is obs  # without --norm-obs: unchanged
     envs.close()
+
+
+def test_a_vector_env_that_does_not_autoreset_next_step_is_refused_and_closed(monkeypatch):
+    # The trainer reads the step after an episode end as its reset row (never trained on); in SAME_STEP mode
+    # that row would be a real step, and the final observation would be lost: refuse such an env up front.
+    made = []
+
+    def same_step(env_id, num_envs, workers=False, fire_reset=False):
+        mode = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+        env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync", vector_kwargs=mode)
+        made.append(env)
+        return env
+
+    monkeypatch.setattr(envs, "make_vector_env", same_step)
+    with pytest.raises(envs.InputError, match="the trainer needs NEXT_STEP"):
+        Envs("CartPole-v1", 2, seed=0)
+    assert made and made[0].closed

@@ -141,9 +141,10 @@ def test_cnn_actor_critic_loss_gradients(arch):
 
 
 @pytest.mark.parametrize("seed", SEEDS)
-def test_categorical_gradients(seed):
+@pytest.mark.parametrize("k", [2, 5, 9, 18])  # 9, 18: BeamRider's and the full Atari action sets (op.reduce)
+def test_categorical_gradients(seed, k):
     rng = np.random.default_rng(seed)
-    b, k = int(rng.integers(1, 7)), int(rng.integers(2, 7))
+    b = int(rng.integers(1, 7))
     logits = 2.0 * rng.standard_normal((b, k))
     actions = rng.integers(0, k, b)
     c = rng.standard_normal(b)  # weights so that every row's gradient is checked
@@ -157,14 +158,35 @@ def test_categorical_gradients(seed):
     assert_close(g_ent, numeric_grad(lambda: float(c @ nets.Categorical(logits).entropy()), logits), LAYER_TOL, "H")
 
 
-def test_categorical_is_stable_and_samples_its_probabilities():
+@pytest.mark.parametrize("p", [[0.1, 0.6, 0.3], [0.02, 0.2, 0.05, 0.13, 0.01, 0.3, 0.04, 0.15, 0.1]])
+def test_categorical_is_stable_and_samples_its_probabilities(p):
     d = nets.Categorical(np.array([[1000.0, 0.0, -1000.0], [0.0, np.log(3.0), 0.0]]))
     assert np.all(np.isfinite(d.logp_all[0, :2]))
     np.testing.assert_allclose(d.probs[1], [0.2, 0.6, 0.2])
-    big = nets.Categorical(np.tile([[0.0, np.log(3.0), 0.0]], (20000, 1)))
-    freq = np.bincount(big.sample(np.random.default_rng(0)), minlength=3) / 20000
-    np.testing.assert_allclose(freq, [0.2, 0.6, 0.2], atol=0.015)  # about 5 standard errors
     assert list(d.mode()) == [0, 1]
+    # asymmetric probabilities (a mirrored or shifted sampler would miss them), 3 and 9 actions
+    big = nets.Categorical(np.tile(np.log(p) + 1.7, (40000, 1)))
+    np.testing.assert_allclose(big.probs[0], p, rtol=1e-12)
+    freq = np.bincount(big.sample(np.random.default_rng(0)), minlength=len(p)) / 40000
+    np.testing.assert_allclose(freq, p, atol=5 * np.sqrt(0.25 / 40000))  # 5 standard errors at most
+
+
+def test_over_actions_is_numpys_reduction_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for k in range(1, 21):  # the column loop below 8 columns, NumPy's reduction from 8 on
+        for b in (1, k, 7):
+            x = rng.standard_normal((b, k)) * 10.0 ** rng.integers(-3, 4, (b, k))
+            for op in (np.maximum, np.add):
+                np.testing.assert_array_equal(nets.over_actions(op, x), op.reduce(x, axis=1, keepdims=True))
+
+
+def test_gaussian_samples_have_the_policys_mean_and_standard_deviation():
+    mean, log_std = np.array([[0.5, -2.0, 0.0]]), np.array([-1.0, 0.3, 1.2])
+    d = nets.DiagGaussian(np.tile(mean, (40000, 1)), log_std)
+    a = d.sample(np.random.default_rng(5))  # (40000, 3)
+    std = np.exp(log_std)
+    assert (np.abs(a.mean(axis=0) - mean[0]) < 5 * std / np.sqrt(40000)).all()  # 5 standard errors
+    np.testing.assert_allclose(a.std(axis=0), std, rtol=5 / np.sqrt(2 * 40000))
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -239,6 +261,49 @@ def test_a2c_loss_parts_and_default_advantage():
     nets.a2c_loss(model, obs, actions, returns, advantages=returns - values, vf_coef=0.5, ent_coef=0.01)
     for k, g in model.grads.items():
         np.testing.assert_array_equal(g, grads_default[k], err_msg=k)
+
+
+def test_importance_weights_scale_the_policy_term_only():
+    rng = np.random.default_rng(6)
+    model = nets.ActorCritic(3, "discrete", 4, rng, arch="separate", dtype=np.float64)
+    obs, actions, returns, adv, weights = make_batch(rng, "discrete", 3, 4, 9)
+    plain = nets.a2c_loss(model, obs, actions, returns, advantages=adv, vf_coef=0.5, ent_coef=0.01)
+    plain_grads = {k: g.copy() for k, g in model.grads.items()}
+    weighted = nets.a2c_loss(model, obs, actions, returns, advantages=adv, weights=weights, vf_coef=0.5, ent_coef=0.01)
+    assert weighted.value_loss == plain.value_loss and weighted.entropy == plain.entropy
+    for k, g in model.grads.items():
+        if k.startswith("v_"):  # the critic's trunk and head: its loss carries no weights
+            np.testing.assert_array_equal(g, plain_grads[k], err_msg=k)
+    logp = nets.Categorical(model.forward(obs)[0]).log_prob(actions)
+    assert weighted.policy_loss == pytest.approx(-np.mean(weights * adv * logp), rel=1e-12)
+    assert weighted.policy_loss != pytest.approx(plain.policy_loss)
+
+
+@pytest.mark.parametrize("term", ["policy", "value", "entropy"])
+def test_a_small_step_down_the_loss_improves_each_term_as_intended(term):
+    # Independent of the loss formula: a gradient step on the policy term alone (A > 0) makes the actions
+    # taken more likely, on the value term alone brings V(s) towards R, on the entropy bonus alone raises H.
+    rng = np.random.default_rng(7)
+    model = nets.ActorCritic(3, "discrete", 4, rng, arch="shared", dtype=np.float64)
+    for p in model.params.values():
+        p += 0.3 * rng.standard_normal(p.shape)
+    obs, actions, returns, _, _ = make_batch(rng, "discrete", 3, 4, 16)
+    adv = np.full(16, 1.0) if term == "policy" else np.zeros(16)
+    coefs = {"policy": (0.0, 0.0), "value": (1.0, 0.0), "entropy": (0.0, 1.0)}[term]
+
+    def measure():
+        head, values = model.forward(obs)
+        d = model.dist(head)
+        return {
+            "policy": d.log_prob(actions).mean(),
+            "value": -np.mean((returns - values) ** 2),
+            "entropy": d.entropy().mean(),
+        }[term]
+
+    before = measure()
+    nets.a2c_loss(model, obs, actions, returns, advantages=adv, vf_coef=coefs[0], ent_coef=coefs[1])
+    model.flat_params -= 1e-3 * model.flat_grads
+    assert measure() > before
 
 
 def test_rmsprop_matches_the_formula_over_several_steps():

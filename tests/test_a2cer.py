@@ -842,16 +842,9 @@ def test_recompute_moves_the_target_by_the_critics_change_at_the_bootstrap(monke
     a2cer.collect(envs, model, rng, envs.reset(), seg, 0, config)
     assert not (seg.terminated | seg.truncated).any()
     model.params["v_head.b"][...] += 0.75  # another critic: every value 0.75 higher
-    targets = []
-    real_loss = nets.a2c_loss
-
-    def loss_recording_its_targets(model, obs, actions, returns, **kw):
-        targets.append(returns.copy())
-        return real_loss(model, obs, actions, returns, **kw)
-
-    monkeypatch.setattr(nets, "a2c_loss", loss_recording_its_targets)
+    calls = loss_calls(monkeypatch)
     a2cer.learn(model, a2cer.make_optimizer(model, config), envs, seg, config)
-    shift = targets[0].reshape(2, 5)[:, 0] - seg.returns[:, 0, 0]  # (N,): step 0 of each thread
+    shift = calls[0]["returns"].reshape(2, 5)[:, 0] - seg.returns[:, 0, 0]  # (N,): step 0 of each thread
     np.testing.assert_allclose(shift, 0.99**5 * 0.75, rtol=1e-12)
     envs.close()
 

@@ -28,6 +28,7 @@ import a2cer  # first: it limits BLAS to one thread before NumPy loads
 # isort: split
 import argparse
 import json
+import os
 import resource
 import sys
 import time
@@ -36,6 +37,7 @@ import numpy as np
 
 import envs
 import nets
+import runs
 from envs import Envs, is_atari
 
 ATARI_FRAME_SKIP = 4  # emulator frames per agent step (envs.atari_wrappers)
@@ -107,6 +109,7 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
         "replay_sps": float(np.median(replay_sps)),
         "frames_per_step": ATARI_FRAME_SKIP if is_atari(env_id) else 1,
         "workers": a2c.config.workers,
+        "blas_core": runs.blas_core(),  # the BLAS kernels, part of the speed as of the results
     }
     result["a2c_ratio"] = result["a2c_sps"] / result["raw_sps"]
     result["replay_ratio"] = result["replay_sps"] / result["raw_sps"]
@@ -203,6 +206,7 @@ def print_table(results: list[dict]) -> None:
         for name in ("a2c", "replay"):
             parts = ", ".join(f"{k} {v:.0%}" for k, v in r[f"{name}_breakdown"].items())
             print(f"{r['env']} {name}: {parts}")
+    print(f"BLAS kernels: {results[0]['blas_core']}, OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
 
 
 def main(argv: list[str] | None = None) -> int:

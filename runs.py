@@ -2,7 +2,7 @@
 
 One run writes four files into its ``--logdir`` (and the checkpoint, ``model.npz`` by default):
 
-    config.json    every setting, the preset applied, package versions, the BLAS thread count, git commit
+    config.json    every setting, the preset applied, package versions, the BLAS kernels and thread count, git commit
                    (and, once resumed, each earlier part's: ``earlier_parts``)
     monitor.csv    one row per finished episode: return r, length l, wall time t, thread, env step
     progress.csv   one row per --log-interval updates: PROGRESS_FIELDS
@@ -17,7 +17,9 @@ written, and on ``--resume`` the rows after the checkpoint's step are dropped be
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
+import glob
 import json
 import math
 import os
@@ -60,11 +62,33 @@ def write_atomic(path: str, text: str) -> None:
         raise
 
 
-def run_info() -> dict:
-    """Package versions, the BLAS thread count and the git commit, recorded in config.json.
+def blas_core() -> str | None:
+    """The CPU kernels NumPy's OpenBLAS runs ("SkylakeX", "Haswell", ...), or None for another BLAS.
 
-    The thread count is part of the result: the same seed and flags repeat bit for bit with the same
-    ``OPENBLAS_NUM_THREADS``, but a different count rounds the matrix products differently.
+    OpenBLAS picks them from the CPU (SkylakeX on one with AVX-512); ``OPENBLAS_CORETYPE`` overrides the pick.
+    """
+    numpy_dir = os.path.dirname(np.__file__)
+    for path in glob.glob(os.path.join(numpy_dir, "..", "numpy.libs", "*openblas*")) + glob.glob(
+        os.path.join(numpy_dir, ".dylibs", "*openblas*")
+    ):
+        try:
+            lib = ctypes.CDLL(path)  # the library NumPy has loaded already: the same handle
+        except OSError:
+            continue
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename"):
+            get_corename = getattr(lib, name, None)
+            if get_corename is not None:
+                get_corename.restype = ctypes.c_char_p
+                return get_corename().decode()
+    return None
+
+
+def run_info() -> dict:
+    """Package versions, the BLAS kernels and thread count and the git commit, recorded in config.json.
+
+    The kernels and the thread count are part of the result: the same seed and flags repeat bit for bit with
+    the same ``blas_core`` and ``OPENBLAS_NUM_THREADS``, but other kernels or another thread count round the
+    matrix products differently, and a run then takes other steps.
     """
     import importlib.metadata
 
@@ -76,6 +100,7 @@ def run_info() -> dict:
             info[package] = importlib.metadata.version(package)
         except importlib.metadata.PackageNotFoundError:
             info[package] = None
+    info["blas_core"] = blas_core()
     info["blas_threads"] = {k: v for k, v in sorted(os.environ.items()) if k.endswith("_NUM_THREADS")}
     here = os.path.dirname(os.path.abspath(__file__))
     try:

@@ -457,7 +457,7 @@ def test_cli_run_writes_the_four_outputs_and_eval_reads_them(tmp_path):
     assert len(progress) == 1 + 3000 // 40 // 20 + 1  # every 20 updates and the last one
     config = json.loads((logdir / "config.json").read_text())
     assert config["config"]["buffer"] == 2 and config["config"]["nenvs"] == 8 and config["preset"]["nenvs"] == 8
-    assert {"numpy", "gymnasium", "mujoco", "ale-py", "git_commit"} <= config.keys()
+    assert {"numpy", "gymnasium", "mujoco", "ale-py", "blas_core", "git_commit"} <= config.keys()
     assert config["blas_threads"]["OPENBLAS_NUM_THREADS"] == "2" and config["blas_threads"]["MKL_NUM_THREADS"]
     summary = json.loads((logdir / "summary.json").read_text())
     phases = summary["seconds_by_phase"]
@@ -670,6 +670,7 @@ def test_bench_json_keys():
     assert keys <= result.keys()
     assert result["env"] == "CartPole-v1" and result["nenvs"] == 16 and result["nsteps"] == 5
     assert result["a2c_ratio"] == pytest.approx(result["a2c_sps"] / result["raw_sps"])
+    assert result["blas_core"] == runs.blas_core()  # the speed's BLAS kernels, as a run's config.json names them
     parts = result["replay_breakdown"]
     assert set(parts) == set(a2cer.PHASES) and sum(parts.values()) == pytest.approx(1.0)
     assert parts["replay sampling"] > 0 and result["a2c_breakdown"]["env stepping"] > 0

@@ -4,6 +4,7 @@ import collections
 import json
 import multiprocessing
 import os
+import platform
 import signal
 import subprocess
 import sys
@@ -125,6 +126,24 @@ def test_overwrite_replaces_a_run(finished_run, tmp_path):
     assert json.loads((logdir / "summary.json").read_text())["steps"] == 800
     assert rows[-1].startswith("800,") and len(rows) == 2  # header and the final row, nothing of the old run
     assert not (logdir / "curves.png").exists()  # no figure of the old run beside the new one
+
+
+@pytest.mark.skipif(runs.blas_core() is None or platform.machine() != "x86_64", reason="needs x86-64 OpenBLAS")
+def test_config_names_the_blas_kernels_that_rounded_the_run(tmp_path):
+    # Runs repeat bit for bit only on the same kernels (docs/results.md, Repeatability): config.json must name
+    # the kernels in use, OPENBLAS_CORETYPE's choice included, so a reader can tell why a seed took other steps.
+    for core in ("Sandybridge", "Haswell"):
+        logdir = tmp_path / core
+        out = subprocess.run(
+            [sys.executable, os.path.join(ROOT, "a2cer.py"), "--env", "CartPole-v1", "--total-steps", "40"]
+            + ["--quiet", "--logdir", str(logdir)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env={**os.environ, "OPENBLAS_CORETYPE": core},
+        )
+        assert out.returncode == 0, out.stderr
+        assert json.loads((logdir / "config.json").read_text())["blas_core"] == core
 
 
 def test_a_resumed_run_keeps_the_run_information_of_its_earlier_parts(tmp_path, monkeypatch):

@@ -9,11 +9,11 @@ processes where training uses them: Atari), stepped with random actions; (2) tra
 (``--buffer 0``); (3) training steps/s with replay (``--buffer 10 --sample 5``); (4) each training
 figure as a ratio of (1); (5) where the training time goes; (6) peak memory, and the memory growth
 between the middle and the end of a longer replay run; for Atari games also (7) the same speeds in
-emulator frames per second (4 per agent step). Pong is left out of the default list when ale-py is
-not installed. The three speeds are measured in turn within each repeat (so a noisy neighbour hits all of them
-alike) and each figure is the median over the repeats, after a warm-up. Training is
-``a2cer.train``'s own loop body, ``a2cer.update_once``, without the file output; the time per phase
-is the one it records in every run's summary.json.
+emulator frames per second (4 per agent step); (8) the BLAS kernels (``runs.blas_core``). Pong is left
+out of the default list when ale-py is not installed. The three speeds are measured in turn within each
+repeat (so a noisy neighbour hits all of them alike) and each figure is the median over the repeats,
+after a warm-up. Training is ``a2cer.train``'s own loop body, ``a2cer.update_once``, without the file
+output; the time per phase is the one it records in every run's summary.json.
 
 ``--cnn`` times the Nature CNN of the Atari runs (float32, as trained) layer by layer, forward and
 backward, at the acting batch (16 observations) and the learning batch (16 x 5), against ``np.matmul``
@@ -109,7 +109,7 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
         "replay_sps": float(np.median(replay_sps)),
         "frames_per_step": ATARI_FRAME_SKIP if is_atari(env_id) else 1,
         "workers": a2c.config.workers,
-        "blas_core": runs.blas_core(),  # the BLAS kernels, part of the speed as of the results
+        "blas_core": runs.blas_core(),  # the BLAS kernels: they move the speed as they move the results
     }
     result["a2c_ratio"] = result["a2c_sps"] / result["raw_sps"]
     result["replay_ratio"] = result["replay_sps"] / result["raw_sps"]

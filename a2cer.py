@@ -23,9 +23,8 @@ from __future__ import annotations
 
 import os
 
-# The networks are small: BLAS threads cost more in synchronisation than they bring (bench.py measured
-# replay training about 2.8x faster with one thread on 2 cores). This must run before NumPy loads its
-# BLAS; a value set in the environment wins.
+# The networks are small: BLAS threads cost more in synchronisation than they bring (bench.py: replay training
+# about 2.8x faster with one thread on 2 cores). Set before NumPy loads its BLAS; a value in the environment wins.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
@@ -369,6 +368,7 @@ class Run:
 def start_run(config: Config) -> Run:
     """The envs, network, optimizer and replay buffer for a resolved ``config``; restored from its --load or
     --resume checkpoint (a resumed run goes on with the stored RNG, counters, replay lists and wall seconds)."""
+    runs.keep_freed_memory()  # Atari's large temporaries reused, not zeroed by the kernel at every update
     rng = np.random.default_rng(config.seed)
     envs, model = build(config, rng)
     n, t = config.nenvs, config.nsteps

@@ -83,6 +83,23 @@ def blas_core() -> str | None:
     return None
 
 
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed memory for the next allocation instead of giving it back to the kernel.
+
+    An Atari update allocates hundreds of MB of temporaries (the CNN's im2col matrices, activations and their
+    gradients). By default glibc maps each block of over 32 MB from the kernel and unmaps it when freed, so the
+    kernel zeroes its pages afresh at every update (about 6,500 page faults per Pong replay update). With the mmap
+    threshold at 1 GiB and trimming off, those blocks come from the heap again, as small ones do. The numbers a
+    run computes are the same bit for bit. -> False where the C library is not glibc (nothing changes there).
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+    return bool(libc.mallopt(m_mmap_threshold, 2**30)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
+
+
 def run_info() -> dict:
     """Package versions, the BLAS kernels and thread count and the git commit, recorded in config.json.
 

@@ -676,6 +676,49 @@ def test_bench_json_keys():
     assert parts["replay sampling"] > 0 and result["a2c_breakdown"]["env stepping"] > 0
 
 
+KEPT_MEMORY_SCRIPT = """
+import resource, sys
+import numpy as np
+import nets
+import runs
+
+def faults(make):  # page faults of the 2nd to 4th time an array is made, filled and freed
+    counts = []
+    for _ in range(4):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        make()
+        counts.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    return max(counts[1:])
+
+def big():
+    np.ones(2**24, dtype=np.float32)  # 64 MiB: over the largest threshold at which glibc maps a block afresh
+
+def update():  # a CNN forward and backward pass at a replay-sized batch: im2col matrices of 50-100 MB
+    model = nets.ActorCritic((84, 84, 4), "discrete", 6, np.random.default_rng(0), (512,), "shared", "relu",
+                             dtype=np.float32)
+    obs = np.random.default_rng(1).integers(0, 256, (128, 84, 84, 4), dtype=np.uint8)
+    head, values = model.forward(obs)
+    model.backward(head, values)
+    return head.tobytes() + values.tobytes() + model.flat_grads.tobytes()
+
+default_faults, default_numbers = faults(big), update()
+assert runs.keep_freed_memory()
+print(default_faults, faults(big), default_numbers == update() == update())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_kept_memory_spares_the_page_faults_and_changes_no_number():
+    """keep_freed_memory: a large block freed and made again is no longer zeroed by the kernel page by page, and
+    the CNN's gradients at a replay-sized batch (blocks from the heap, not fresh maps) are the same bits."""
+    out = subprocess.run([sys.executable, "-c", KEPT_MEMORY_SCRIPT], capture_output=True, text=True, timeout=120,
+                         cwd=ROOT)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    default_faults, kept_faults, same = out.stdout.split()
+    assert int(default_faults) >= 16 and int(kept_faults) <= 2, out.stdout  # 64 MiB: 32 huge pages or 16,384 small
+    assert same == "True"
+
+
 def test_bench_cnn_counts_the_products_the_layers_compute():
     """bench.py --cnn's GFLOP/s rest on matmul_shapes: they must be the shapes of the arrays each layer multiplies."""
     import bench

@@ -109,8 +109,9 @@ class Conv2d:
     once into a (B H' W', k k C) matrix and multiplied by W as a (k k C, F) matrix. Channels last keeps
     that copy fast (runs of k C contiguous numbers) and the output needs no transpose. Backward reuses
     the matrix for dW, and for dx adds dout W^T back onto every input position a window covered
-    (col2im, one strided slice per kernel offset); ``input_grad=False`` skips dx (the first layer,
-    whose input is the observation). Orthogonal init on the (k k C, F) matrix, as in baselines.
+    (col2im, one strided slice per kernel offset, 16 observations at a time so that their part of dx stays
+    in cache: the same sums in the same order); ``input_grad=False`` skips dx (the first layer, whose input is
+    the observation). Orthogonal init on the (k k C, F) matrix, as in baselines.
     """
 
     def __init__(
@@ -141,9 +142,11 @@ class Conv2d:
         h_out, w_out = self.out_hw
         d_cols = (d_out @ self.params["W"].reshape(self.cols.shape[1], -1).T).reshape(b, h_out, w_out, k, k, c)
         dx = np.zeros(self.x_shape, dtype=dout.dtype)
-        for i in range(k):  # col2im: window offset (i, j) of output (h, w) is input (h s + i, w s + j)
-            for j in range(k):
-                dx[:, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_cols[:, :, :, i, j]
+        for first in range(0, b, 16):  # col2im, 16 observations at a time (docstring)
+            dx_b, d_b = dx[first : first + 16], d_cols[first : first + 16]  # views
+            for i in range(k):  # window offset (i, j) of output (h, w) is input (h s + i, w s + j)
+                for j in range(k):
+                    dx_b[:, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_b[:, :, :, i, j]
         return dx
 
 
@@ -287,8 +290,7 @@ class DiagGaussian:
     """pi(a|s) = N(mean, diag(exp(log_std))^2); mean: (B, D), log_std: (D,) shared by all states."""
 
     def __init__(self, mean: np.ndarray, log_std: np.ndarray):
-        self.mean = mean
-        self.log_std = log_std
+        self.mean, self.log_std = mean, log_std
         self.std = np.exp(log_std)
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
@@ -591,10 +593,8 @@ def load_checkpoint(path: str, model: ActorCritic, opt: RMSProp | None = None) -
             if stored is None:
                 raise ValueError(f"{path} has no {prefix}/{k}: it was saved from another network")
             if stored.shape != v.shape:
-                raise ValueError(
-                    f"{path}: {prefix}/{k} has shape {stored.shape} but this network needs {v.shape} "
-                    "(another env, --hidden or --arch?)"
-                )
+                needs = f"{prefix}/{k} has shape {stored.shape} but this network needs {v.shape}"
+                raise ValueError(f"{path}: {needs} (another env, --hidden or --arch?)")
         for k, v in dest.items():
             v[...] = arrays[f"{prefix}/{k}"]
     return {k: v for k, v in arrays.items() if not k.startswith(("param/", "rmsprop/"))}

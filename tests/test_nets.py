@@ -105,6 +105,13 @@ def test_conv2d_forward_and_gradients(seed, k, stride):
     check_layer(layer, x, rng, f"Conv2d k{k} s{stride} x{x.shape}")
 
 
+def test_conv2d_input_gradient_over_more_observations_than_one_col2im_block():
+    """col2im adds 16 observations at a time: 35 are two whole blocks and a part, with overlapping windows."""
+    rng = np.random.default_rng(3)
+    layer = nets.Conv2d(2, 3, 3, 2, 1.0, rng)
+    check_layer(layer, rng.standard_normal((35, 7, 7, 2)), rng, "Conv2d k3 s2 over 35 observations")
+
+
 def test_flatten_and_cnn_gradients():
     rng = np.random.default_rng(0)
     net = nets.cnn((11, 9, 2), rng, conv=((3, 3, 2), (4, 2, 1)), hidden=(5,))

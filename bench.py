@@ -146,6 +146,7 @@ def matmul_shapes(layer, x: np.ndarray, out: np.ndarray) -> tuple[tuple[tuple[in
 def bench_cnn(batch: int, repeats: int, seconds: float) -> list[dict]:
     """Per layer of the Atari CNN at ``batch``: forward and backward seconds and GFLOP/s, and the same for
     np.matmul alone on that layer's matrix shapes (measured in turn, median over ``repeats``)."""
+    runs.keep_freed_memory()  # as in training (a2cer.start_run): the im2col matrices are not mapped afresh each call
     rng = np.random.default_rng(0)
     trunk = nets.cnn((84, 84, 4), rng, dtype=np.float32)
     x = rng.uniform(0, 1, (batch, 84, 84, 4)).astype(np.float32)

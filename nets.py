@@ -141,9 +141,9 @@ class Conv2d:
         b, _, _, c = self.x_shape
         h_out, w_out = self.out_hw
         d_cols = (d_out @ self.params["W"].reshape(self.cols.shape[1], -1).T).reshape(b, h_out, w_out, k, k, c)
-        dx = np.zeros(self.x_shape, dtype=dout.dtype)
-        for first in range(0, b, 16):  # col2im, 16 observations at a time (docstring)
-            dx_b, d_b = dx[first : first + 16], d_cols[first : first + 16]  # views
+        dx, block = np.zeros(self.x_shape, dtype=dout.dtype), 16  # col2im, 16 observations at a time (docstring)
+        for first in range(0, b, block):
+            dx_b, d_b = dx[first : first + block], d_cols[first : first + block]  # views
             for i in range(k):  # window offset (i, j) of output (h, w) is input (h s + i, w s + j)
                 for j in range(k):
                     dx_b[:, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_b[:, :, :, i, j]

@@ -88,16 +88,17 @@ def keep_freed_memory() -> bool:
 
     An Atari update allocates hundreds of MB of temporaries (the CNN's im2col matrices, activations and their
     gradients). By default glibc maps each block of over 32 MB from the kernel and unmaps it when freed, so the
-    kernel zeroes its pages afresh at every update (about 6,500 page faults per Pong replay update). With the mmap
-    threshold at 1 GiB and trimming off, those blocks come from the heap again, as small ones do. The numbers a
-    run computes are the same bit for bit. -> False where the C library is not glibc (nothing changes there).
+    kernel zeroes its pages afresh at every update (about 6,500 page faults per Pong replay update). With no block
+    mapped on its own (M_MMAP_MAX 0, which every glibc accepts) and trimming off, those blocks come from the heap
+    again, as small ones do. The numbers a run computes are the same bit for bit. -> False where the C library is
+    not glibc (nothing changes there).
     """
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:
         return False
-    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
-    return bool(libc.mallopt(m_mmap_threshold, 2**30)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
+    m_trim_threshold, m_mmap_max = -1, -4  # glibc's malloc.h
+    return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
 
 
 def run_info() -> dict:

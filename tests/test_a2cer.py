@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import platform
 import subprocess
 import sys
 
@@ -693,7 +694,7 @@ def faults(make):  # page faults of the 2nd to 4th time an array is made, filled
 def big():
     np.ones(2**24, dtype=np.float32)  # 64 MiB: over the largest threshold at which glibc maps a block afresh
 
-def update():  # a CNN forward and backward pass at a replay-sized batch: im2col matrices of 50-100 MB
+def update():  # a CNN forward and backward pass at 128 observations: the first layer's im2col matrix is 52 MB
     model = nets.ActorCritic((84, 84, 4), "discrete", 6, np.random.default_rng(0), (512,), "shared", "relu",
                              dtype=np.float32)
     obs = np.random.default_rng(1).integers(0, 256, (128, 84, 84, 4), dtype=np.uint8)
@@ -707,10 +708,10 @@ print(default_faults, faults(big), default_numbers == update() == update())
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc")
 def test_kept_memory_spares_the_page_faults_and_changes_no_number():
     """keep_freed_memory: a large block freed and made again is no longer zeroed by the kernel page by page, and
-    the CNN's gradients at a replay-sized batch (blocks from the heap, not fresh maps) are the same bits."""
+    the CNN's gradients at 128 observations (blocks from the heap, not fresh maps) are the same bits."""
     out = subprocess.run([sys.executable, "-c", KEPT_MEMORY_SCRIPT], capture_output=True, text=True, timeout=120,
                          cwd=ROOT)  # fmt: skip
     assert out.returncode == 0, out.stderr

@@ -1,7 +1,7 @@
 """A2CER: advantage actor-critic with experience replay (the paper's Algorithm 1), in plain NumPy.
 
     python a2cer.py --env CartPole-v1 --buffer 10 --sample 5     # A2C with replay (Sec. III-B)
-    python a2cer.py --env CartPole-v1 --buffer 0                 # the A2C baseline (Sec. IV-A)
+    python a2cer.py --env CartPole-v1 --buffer 0                 # A2C, no replay (--preset paper: Sec. IV-A's)
 
 The N "threads" of Algorithm 1 are the N members of a synchronous vector env (``envs.py``); they share
 one network (``nets.py``), so "synchronize thread-specific parameters" is implicit. Each update:
@@ -12,8 +12,8 @@ one network (``nets.py``), so "synchronize thread-specific parameters" is implic
    the buffer stores each trajectory with its returns (Sec. III-B)            -> ``nstep_returns``
 3. "Add the trajectory into replay buffer"; the latest trajectory plus
    ``--sample`` past ones per thread form the minibatch (Sec. III-B)          -> ``minibatch``, ``replay.py``
-4. the policy and value gradients of Algorithm 1, averaged over the minibatch's steps,
-   one RMSProp step ("Replay the mini-batch and update the network")         -> ``learn``
+4. the policy and value gradients of Algorithm 1 (with A2C's entropy bonus and clipping), averaged over the
+   minibatch's steps, one RMSProp step ("Replay the mini-batch and update the network") -> ``learn``
 
 ``train`` is the loop around them (``train(preset_config("CartPole-v1", total_steps=20_000))`` from Python).
 Beside it: run files, checkpoints (``runs.py``); presets, checks, ``--help`` (``cli.py``); ``evaluation.py``.
@@ -57,7 +57,7 @@ class Config:
     nsteps: int = 5
     """Steps each thread acts per update: Algorithm 1's t_max."""
     total_steps: int = 1_000_000
-    """Environment steps to train for, summed over all threads."""
+    """Environment steps to train for, summed over all threads (rounded up to whole updates)."""
     gamma: float = 0.99
     """Discount factor."""
     gae_lambda: float = 1.0
@@ -69,13 +69,13 @@ class Config:
     max_grad_norm: float = 0.5
     """Global gradient-norm clipping limit."""
     seed: int = 1
-    """Seed of the network, the action and replay sampling, the envs (member i: seed + i; a resume: + update)."""
+    """Seeds the network, actions, replay, envs (member i: seed + i, CartPole one generator: seed; resume + update)."""
     buffer: int = 0
     """Replay buffer size: past trajectories kept per thread (Sec. III-B). 0 is the A2C baseline."""
     sample: int = 0
     """Past trajectories replayed per thread and update, besides the latest one (at most --buffer)."""
     prioritized: bool = False
-    """Sample past trajectories with probability softmax(return / temperature) instead of uniformly."""
+    """Sample past trajectories by softmax(G / temperature), G their stored first-step R (replay.py), not uniformly."""
     temperature: float = 1.0
     """Softmax temperature of prioritised sampling; large values approach uniform sampling."""
     correction: Literal["none", "vtrace", "recompute"] = "none"
@@ -167,7 +167,7 @@ def nstep_returns(
     rewards, terminated, truncated: (..., T); values: (..., T + 1) -> returns (..., T).
     """
     returns = np.empty_like(rewards)
-    ret = values[..., -1]  # R <- V(s_t) at the segment end
+    ret = values[..., -1]  # R <- V(s_t) at the segment end (0 if terminal: the loop's first pass)
     for i in reversed(range(rewards.shape[-1])):  # a loop over the t_max steps, vectorised over threads
         if lam != 1.0:
             ret = lam * ret + (1.0 - lam) * values[..., i + 1]
@@ -227,7 +227,7 @@ def collect(
     shared = model.arch == "shared"
     values = np.zeros((envs.num_envs, nsteps + 1)) if shared else None  # (N, T + 1): V(s_0) ... V(s_T)
     for t in range(nsteps):
-        if shared:  # one pass of the shared trunk gives both heads (the Atari CNN: no second pass later)
+        if shared:  # one pass of the shared trunk gives both heads (the Atari CNN: no second pass over the T steps)
             head, values[:, t] = model.forward(envs.normalize_obs(obs))
         else:  # the policy trunk alone; the value trunk runs once below, batched over all steps (faster)
             head = model.policy(envs.normalize_obs(obs))
@@ -253,9 +253,9 @@ def collect(
 
 
 def minibatch(seg: Trajectories, replay: ReplayBuffer | None, rng: np.random.Generator, config: Config) -> Trajectories:
-    """Sec. III-B: the latest trajectory of every thread (always, first) plus --sample past ones per thread.
+    """Sec. III-B: the latest trajectory of every thread (always, first) plus k = min(--sample, stored) past ones.
 
-    The past ones are drawn before the latest is added, so they are distinct from it. -> (N, 1 + k, T, ...).
+    The past ones are drawn per thread before the latest is added, so they are distinct from it. -> (N, 1 + k, T, ...).
     """
     if replay is None:  # --buffer 0: the A2C baseline, on-policy
         return seg
@@ -367,7 +367,7 @@ class Run:
 
 def start_run(config: Config) -> Run:
     """The envs, network, optimizer and replay buffer for a resolved ``config``; restored from its --load or
-    --resume checkpoint (a resumed run goes on with the stored RNG, counters, replay lists and wall seconds)."""
+    --resume checkpoint (a resumed run goes on with the stored RNG, counters, replay buffer and wall seconds)."""
     runs.keep_freed_memory()  # Atari's large temporaries reused, not zeroed by the kernel at every update
     rng = np.random.default_rng(config.seed)
     envs, model = build(config, rng)
@@ -409,7 +409,7 @@ def update_once(run: Run) -> tuple[list[tuple[float, int, int, int]], dict]:
     t2 = time.perf_counter()
     run.opt.lr = learning_rate(config, run.update, run.n_updates)
     stats = learn(run.model, run.opt, run.envs, batch, config)  # "Replay the mini-batch and update the network"
-    run.envs.update_obs_stats(run.seg.obs[:, 0, :-1])  # (N, T, *obs_shape): the steps acted on
+    run.envs.update_obs_stats(run.seg.obs[:, 0, :-1])  # (N, T, *obs_shape); after learn: it normalised as acting did
     t3 = time.perf_counter()
     env_seconds = run.envs.step_seconds - env_before
     clock["acting"] += t1 - t0 - env_seconds
@@ -442,7 +442,7 @@ def train(config: Config) -> dict:
         cleanup.callback(progress.done)
         if not config.quiet:
             runs.print_start(config, cli.as_flags(preset), run.replay, run.step)
-        recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C's running average: last 100
+        recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C's running average (window 100: ours)
         stop = runs.catch_stop_signals(cleanup)  # SIGINT, SIGTERM, SIGHUP: stop after this update, checkpointed
         while run.update < run.n_updates and stop["signal"] is None:  # Algorithm 1: for T < T_max
             try:

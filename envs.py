@@ -100,8 +100,8 @@ class FireReset(gym.Wrapper):
     """Press FIRE after a reset and after every lost life: Breakout's ball waits for it.
 
     As OpenAI baselines' ``FireResetEnv`` (which its episodic-life reset also runs after a lost life),
-    but one press, and the press's reward is kept in the step's so that the score stays whole. The
-    presses are the emulator's steps (4 frames each), not the agent's.
+    but one press; after a lost life its reward is added to the step's, so the score stays whole (reset drops the
+    reward of its press, at the serve). The presses are the emulator's steps (4 frames each), not the agent's.
     """
 
     FIRE = 1  # the ALE's action index of FIRE in every game that has it

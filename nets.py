@@ -64,7 +64,7 @@ class Linear:
         np.add.reduce(dout, axis=0, out=self.grads["b"])  # (n_out,): the sum over the batch, as np.sum
         if not self.input_grad:
             return None
-        if self.params["W"].shape[1] == 1:  # the value head: an outer product, where matmul's loop is 3x slower
+        if self.params["W"].shape[1] == 1:  # one output (V, a 1-D Gaussian): an outer product; matmul's 3x slower
             return dout * self.params["W"].T + 0.0  # + 0.0 makes a -0.0 matmul's +0.0: the same bits either way
         return dout @ self.params["W"].T  # (B, n_in)
 
@@ -451,9 +451,9 @@ def a2c_loss(
 
     L = -mean(w * A * log pi(a|s)) + vf_coef * mean((R - V(s))^2) - ent_coef * mean(H(pi(.|s)))
 
-    The first term is the policy gradient ``d theta += grad log pi(a_i|s_i) (R - V(s_i))``, the
-    second the value gradient ``d theta_v += d (R - V(s_i))^2 / d theta_v`` (Algorithm 1's two
-    "Accumulate gradients" lines), the third the usual A3C/A2C entropy bonus. The advantage ``A`` is a
+    Descending L follows Algorithm 1's two "Accumulate gradients" lines: the first term's gradient is
+    -d theta / B, ``d theta = sum_i grad log pi(a_i|s_i) (R_i - V(s_i))``, the second's vf_coef / B times
+    ``sum_i d (R_i - V(s_i))^2 / d theta_v``; the third is A3C/A2C's entropy bonus. The advantage ``A`` is a
     constant: when ``advantages`` is None it is ``R - V(s)`` from this forward pass, with no gradient
     through it. ``weights`` (B,) default to 1 (on-policy); V-trace passes truncated importance weights.
 

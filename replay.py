@@ -86,8 +86,8 @@ class ReplayBuffer:
 
         p_j = exp((G_j - max G) / tau) / sum_l exp((G_l - max G) / tau),   tau = --temperature,
 
-    G_j = R at the trajectory's first step: "the return of the entire trajectory" that Sec. III-B stores with
-    it: its discounted rewards up to its first episode end (nothing more at a terminal, the discounted
+    G_j = R at the trajectory's first step, our stand-in for "the return of the entire trajectory" that Sec. III-B
+    stores with it: its discounted rewards up to its first episode end (nothing more at a terminal, the discounted
     V(final obs) at a time limit), else to its last step plus the discounted V(s_T), by the critic of the time
     it was collected (a lambda-return with --gae-lambda < 1), in the trainer's reward units (--norm-reward
     scales them). It is not recomputed, whatever --correction does with the targets.

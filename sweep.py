@@ -278,11 +278,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--flags", default="", help='flags added to every run, e.g. "--correction vtrace"; one flag: --flags=--workers'
     )
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="seeds of every setting")
-    parser.add_argument("--total-steps", type=int, help="steps of every run (--table2: per-env defaults)")
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=[1, 2, 3], help="seeds of every setting (default: 1 2 3)"
+    )
+    parser.add_argument("--total-steps", type=int, help="steps of every run (needed; --table2: per-env defaults)")
     parser.add_argument("--threshold", type=float, help="running-mean return that counts as solved")
-    parser.add_argument("--window", type=int, default=100, help="running-mean window in episodes")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="local runs at once")
+    parser.add_argument(
+        "--window", type=int, default=100, help="running-mean window in episodes (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="local runs at once (default: the cores, %(default)s)"
+    )
     parser.add_argument(
         "--summary", action="store_true", help="print the summary of the runs finished so far and run nothing"
     )

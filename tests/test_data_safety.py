@@ -88,6 +88,12 @@ def test_record_to_an_unwritable_path_is_refused_before_the_evaluation(run_folde
     assert "mean return" not in out.stdout
 
 
+def test_record_to_a_file_not_named_gif_is_refused(run_folder, tmp_path):
+    out = cli("--load", str(run_folder / "model.npz"), "--eval", "1", "--record", str(tmp_path / "x.png"))
+    assert_one_line_error(out, f"--record writes an animated GIF: give a FILE.gif, not {tmp_path / 'x.png'}")
+    assert "mean return" not in out.stdout and not (tmp_path / "x.png").exists()
+
+
 @pytest.mark.parametrize(
     "flag, value", [("--lr", "inf"), ("--ent-coef", "nan"), ("--gamma", "nan"), ("--vf-coef", "inf")]
 )

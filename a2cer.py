@@ -146,7 +146,7 @@ def resolve(config: Config) -> Config:
     logdir = config.logdir or os.path.join("runs", f"{config.env}__{tag}__seed{config.seed}")
     norm_obs = is_mujoco(config.env) if config.norm_obs is None else config.norm_obs
     workers = is_atari(config.env) if config.workers is None else config.workers
-    save = config.save or os.path.join(logdir, "model.npz")
+    save = os.path.abspath(config.save) if config.save else os.path.join(logdir, "model.npz")  # resumable anywhere
     return dataclasses.replace(config, logdir=logdir, save=save, norm_obs=norm_obs, workers=workers)
 
 
@@ -377,7 +377,7 @@ def start_run(config: Config) -> Run:
     run = Run(config, rng, envs, model, opt, seg, replay, n_updates=math.ceil(config.total_steps / (n * t)))
     try:
         if config.load or config.resume:
-            extra = runs.load_checkpoint(config.save if config.resume else config.load, model, run.opt, envs)
+            extra = runs.load_checkpoint(config.save if config.resume else config.load, model, run.opt, envs, config)
             if config.resume:  # go on exactly where the checkpoint stopped, but for the env states
                 rng.bit_generator.state = json.loads(str(extra["rng"]))
                 run.step, run.update = (int(x) for x in extra["counters"])
@@ -441,7 +441,7 @@ def train(config: Config) -> dict:
         progress = runs.ProgressLine(run.n_updates * config.nenvs * config.nsteps, config.quiet, run.step)
         cleanup.callback(progress.done)
         if not config.quiet:
-            runs.print_start(config, cli.as_flags(preset), run.replay, run.step)
+            cli.print_start(config, cli.as_flags(preset), run.replay, run.step)
         recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C's running average (window 100: ours)
         stop = runs.catch_stop_signals(cleanup)  # SIGINT, SIGTERM, SIGHUP: stop after this update, checkpointed
         while run.update < run.n_updates and stop["signal"] is None:  # Algorithm 1: for T < T_max
@@ -477,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
         args, resume_dir, episodes, gif = cli.parse(Config, argv)
         if resume_dir is not None:
             stored = runs.stored_settings(resume_dir, args)  # the run in DIR, wherever it was started
-            config = cli.config_from_dict(Config, stored, **args, resume=True, overwrite=False, load="")
+            config = cli.config_from_dict(Config, stored, **{**args, "resume": True, "overwrite": False, "load": ""})
         else:
             config = preset_config(**args)
         if episodes is not None:

@@ -12,11 +12,14 @@ import ast
 import dataclasses
 import inspect
 import math
+import os
+import sys
 import textwrap
 import typing
 from typing import Literal
 
 from envs import InputError, check_env_id, is_atari
+from replay import ReplayBuffer
 
 # Tianshou's MuJoCo A2C benchmark settings (16 envs x 5 steps, RMSProp lr 7e-4 decayed linearly,
 # GAE 0.95, return normalisation, log-std initialised to -0.5), with the entropy bonus off: in our
@@ -271,7 +274,7 @@ def validate(config) -> None:
     for name in positive:
         if not getattr(config, name) > 0:
             raise InputError(f"{flag(name)} must be positive, got {getattr(config, name)}")
-    for name in ("buffer", "sample", "ent_coef", "vf_coef", "lr_decay_start"):
+    for name in ("buffer", "sample", "ent_coef", "vf_coef", "lr_decay_start", "seed"):
         if getattr(config, name) < 0:
             raise InputError(f"{flag(name)} must be 0 or more, got {getattr(config, name)}")
     for f in dataclasses.fields(config):
@@ -303,3 +306,68 @@ def validate(config) -> None:
         if typing.get_origin(hint) is Literal and getattr(config, name) not in typing.get_args(hint):
             choices = ", ".join(typing.get_args(hint))
             raise InputError(f"{flag(name)} must be one of {choices}, got {getattr(config, name)!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# What the terminal shows at the start and the end of a run.
+
+
+def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: int) -> None:
+    """The run's first lines: its shape, the preset it got, replay memory, where a resume starts."""
+    target = "" if config.correction == "none" else f", correction {config.correction}"
+    print(f"A2CER on {config.env}: {config.nenvs} threads x {config.nsteps} steps, buffer {config.buffer}, "
+          f"sample {config.sample}{target}; outputs in {config.logdir}")  # fmt: skip
+    if preset_flags:
+        print(f"preset for {config.env} (--preset {config.preset}): {preset_flags} (a flag you give wins)")
+    per_update = config.nenvs * config.nsteps
+    if config.total_steps % per_update:
+        steps = -(-config.total_steps // per_update) * per_update
+        print(f"--total-steps {config.total_steps:,} is trained as {steps:,}: whole updates of {per_update} steps")
+    if replay is not None:
+        print(f"replay storage: {replay.data.nbytes / 2**10:,.0f} KiB, preallocated (stays flat)")
+    if config.resume:
+        print(f"resuming {config.logdir} at step {step:,} (episodes in flight restart)")
+
+
+def typed_path(path: str) -> str:
+    """``path`` as the user would type it: relative inside the current folder, else absolute."""
+    here = os.path.relpath(path)
+    return here if not here.startswith("..") else os.path.abspath(path)
+
+
+def python() -> str:
+    """This interpreter as the user would type it: ``.venv/bin/python`` inside the current folder, else its path."""
+    return typed_path(sys.executable)
+
+
+def end_message(
+    step: int, wall: str, count: int, mean: float | None, threshold: float | None, first: float | None,
+    signal_name: str | None = None,
+) -> str:  # fmt: skip
+    """The line that says how a run ended: ``mean`` of the last ``count`` (at most 100) episodes against the
+    env's reward ``threshold``, which the running mean first reached at step ``first``.
+
+    >>> end_message(400_000, "25 s", 100, 500.0, 475.0, 151_872)
+    'solved: running mean 500.0 >= 475 at step 400,000 (25 s), first at step 151,872'
+    >>> end_message(400_000, "25 s", 100, 9.4, 475.0, 245_160)
+    'not solved: running mean 9.4 < 475 at step 400,000 (25 s); it reached 475 at step 245,160, then fell'
+    >>> end_message(160, "0 s", 0, None, -110.0, None)
+    'done: 160 steps (0 s); no episode has finished yet: give more --total-steps'
+    >>> end_message(800, "0 s", 7, 21.3, 475.0, None)
+    'done: 800 steps (0 s); mean return of the 7 episodes so far 21.3 (the metric needs 100)'
+    """
+    if signal_name:
+        head = f"stopped by {signal_name} at step {step:,} ({wall}): checkpoint written, logs flushed"
+        return head if mean is None else f"{head}; running mean {mean:.1f}"
+    if mean is None:
+        return f"done: {step:,} steps ({wall}); no episode has finished yet: give more --total-steps"
+    if count < 100:
+        so_far = f"mean return of the {count} episodes so far {mean:.1f} (the metric needs 100)"
+        return f"done: {step:,} steps ({wall}); {so_far}"
+    at = f"at step {step:,} ({wall})"
+    if threshold is None:
+        return f"done: running mean of the last 100 episodes {mean:.1f} {at}"
+    if mean >= threshold:
+        return f"solved: running mean {mean:.1f} >= {threshold:g} {at}, first at step {first:,.0f}"
+    reached = f"; it reached {threshold:g} at step {first:,.0f}, then fell" if first is not None else ""
+    return f"not solved: running mean {mean:.1f} < {threshold:g} {at}{reached}"

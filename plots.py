@@ -376,6 +376,7 @@ def plot_table2(sweep_dir: str, out: str, window: int = 100, envs: list[str] | N
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Learning curves (the paper's Sec. III-C metric) of a2cer.py runs.")
+    parser.error = lambda message: parser.exit(2, f"plots.py: error: {message} (see --help)\n")  # one line
     parser.add_argument("runs", nargs="*", help="run directories (each with monitor.csv and config.json)")
     parser.add_argument("--table2", metavar="SWEEP_DIR", help="plot the Table II grid of a sweep.py --table2 run")
     parser.add_argument(
@@ -401,6 +402,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--at takes positive env steps, got {min(args.at)}")
     if bool(args.runs) == bool(args.table2):
         parser.error("give run directories or --table2 SWEEP_DIR (one of the two)")
+    if args.out is not None and os.path.splitext(args.out)[1].lower() not in (".png", ".pdf", ".svg", ".jpg"):
+        parser.error(f"-o {args.out}: give a .png, .pdf, .svg or .jpg file")
+    if args.out is not None and not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
+        parser.error(f"-o {args.out}: its folder does not exist")
     if args.out is None:  # beside the runs, never in the current folder
         folder = args.table2 or os.path.commonpath([os.path.abspath(r) for r in args.runs])
         args.out = os.path.join(os.path.relpath(folder), "table2.png" if args.table2 else "curves.png")

@@ -36,7 +36,6 @@ import cli
 import nets
 import plots
 from envs import Envs, InputError, check_env_id
-from replay import ReplayBuffer
 
 PROGRESS_FIELDS = (
     "step updates fps return_mean return_median return_min return_max "
@@ -152,39 +151,46 @@ class RunLog:
         os.makedirs(config.logdir, exist_ok=True)
         config_path = os.path.join(config.logdir, "config.json")
         doc = {"config": dataclasses.asdict(config), "preset": preset, **run_info()}
-        if resume_step is not None:  # this part's versions above; the earlier parts' are kept
-            doc.update(resumed_at_step=resume_step, earlier_parts=earlier_parts(config_path))
-        write_atomic(config_path, json.dumps(doc, indent=2) + "\n")
         monitor_path = os.path.join(config.logdir, "monitor.csv")
         progress_path = os.path.join(config.logdir, "progress.csv")
-        self.kept_returns: list[float] = []
+        self.save, self.t_start, self.kept_returns = config.save, time.time(), []
         if resume_step is None:
-            self.t_start = time.time()
             header = "#" + json.dumps({"t_start": self.t_start, "env_id": config.env}) + "\nr,l,t,thread,step\n"
-            write_atomic(monitor_path, header)
-            write_atomic(progress_path, ",".join(PROGRESS_FIELDS) + "\n")
-        else:
-            monitor = keep_rows_until(monitor_path, 2, "step", resume_step)
-            keep_rows_until(progress_path, 1, "step", resume_step)
-            self.t_start = json.loads(monitor[0][1:])["t_start"]
-            self.kept_returns = [float(line.split(",")[0]) for line in monitor[2:]]
+            files = {monitor_path: header, progress_path: ",".join(PROGRESS_FIELDS) + "\n"}
+        else:  # both logs read and checked before any file is written; this part's versions, the earlier parts kept
+            doc.update(resumed_at_step=resume_step, earlier_parts=earlier_parts(config_path))
+            monitor, progress = rows_until(monitor_path, 2, resume_step), rows_until(progress_path, 1, resume_step)
+            try:
+                self.t_start = json.loads(monitor[0][1:])["t_start"]
+                self.kept_returns = [float(line.split(",")[0]) for line in monitor[2:]]
+            except (ValueError, KeyError, TypeError) as e:
+                raise InputError(f"cannot resume: {monitor_path} is malformed ({type(e).__name__}: {e})") from None
+            files = {monitor_path: "\n".join(monitor) + "\n", progress_path: "\n".join(progress) + "\n"}
+        for path, text in {config_path: json.dumps(doc, indent=2) + "\n", **files}.items():
+            write_atomic(path, text)
         self.episode_count = len(self.kept_returns)
         self.monitor = open(monitor_path, "a")
         self.progress = open(progress_path, "a")
 
     def episodes(self, episodes: list[tuple[float, int, int, int]]) -> None:
         """monitor.csv rows for (return, length, thread, env step) of each finished episode."""
-        for ret, length, thread, step in episodes:
-            self.monitor.write(f"{ret:.6g},{length},{time.time() - self.t_start:.3f},{thread},{step}\n")
-        self.episode_count += len(episodes)
+        t = time.time() - self.t_start
         if episodes:
-            self.monitor.flush()
+            self.write(self.monitor, "".join(f"{r:.6g},{n},{t:.3f},{i},{step}\n" for r, n, i, step in episodes))
+        self.episode_count += len(episodes)
 
     def row(self, row: dict) -> None:
         """One progress.csv row: the counters (step, updates) in full, the statistics to 6 digits."""
         cells = (str(v) if isinstance(v, int) else f"{v:.6g}" for v in (row[k] for k in PROGRESS_FIELDS))
-        self.progress.write(",".join(cells) + "\n")
-        self.progress.flush()
+        self.write(self.progress, ",".join(cells) + "\n")
+
+    def write(self, f, text: str) -> None:
+        """Write and flush; a full disk ends the run naming the last good checkpoint (resume drops a torn row)."""
+        try:
+            f.write(text)
+            f.flush()
+        except OSError as e:
+            raise OSError(f"cannot write {f.name} ({e.strerror or e}); {last_checkpoint(self.save)}") from None
 
     def close(self) -> None:
         """Flush and close both files as far as the disk takes them (never hiding the error that ended a run)."""
@@ -193,18 +199,18 @@ class RunLog:
                 f.close()
 
 
-def keep_rows_until(path: str, header_lines: int, column: str, last_step: int) -> list[str]:
-    """Rewrite the CSV at ``path`` (atomically) without its rows whose ``column`` is above ``last_step``."""
+def rows_until(path: str, header_lines: int, last_step: int) -> list[str]:
+    """The lines of the CSV at ``path`` without its rows whose ``step`` is above ``last_step``, nor a last row cut
+    short (a full disk or a kill while writing it: no newline at its end)."""
     try:
         with open(path) as f:
-            lines = f.read().splitlines()
-        col = lines[header_lines - 1].split(",").index(column)
+            text = f.read()
+        lines = text.splitlines()[: None if text.endswith("\n") else -1]
+        col = lines[header_lines - 1].split(",").index("step")
         # float(): progress.csv files of earlier versions wrote steps of a million and more as 1.2e+06
-        kept = lines[:header_lines] + [x for x in lines[header_lines:] if int(float(x.split(",")[col])) <= last_step]
+        return lines[:header_lines] + [x for x in lines[header_lines:] if int(float(x.split(",")[col])) <= last_step]
     except (OSError, ValueError, IndexError) as e:
         raise InputError(f"cannot resume: {path} is missing or malformed ({type(e).__name__}: {e})") from None
-    write_atomic(path, "\n".join(kept) + "\n")
-    return kept
 
 
 class ProgressLine:
@@ -301,11 +307,13 @@ def claim(config):
         with contextlib.suppress(OSError):
             os.remove(mine)
     try:
-        check_writable(config.save, "--save")
+        check_save(config, lock_path)
         check_outputs(config)
         yield
     finally:
-        os.remove(lock_path)
+        with contextlib.suppress(OSError):  # a folder made read-only mid-run: its own error is the one shown
+            if lock_holder(lock_path) == os.getpid():  # not a lock another process holds now
+                os.remove(lock_path)
         for folder in made:  # deepest first: the folders this claim made, if nothing was written into them
             with contextlib.suppress(OSError):
                 os.rmdir(folder)
@@ -332,6 +340,8 @@ def lock_holder(lock_path: str) -> int | None:
 
 def check_writable(path: str, flag: str) -> None:
     """InputError unless a file can be created beside ``path`` (its folder exists and takes a file)."""
+    if os.path.isdir(path):
+        raise InputError(f"{flag} {path} is a folder: name a file")
     folder = os.path.dirname(os.path.abspath(path))
     probe = os.path.join(folder, f".a2cer-probe{os.getpid()}")
     try:
@@ -339,6 +349,25 @@ def check_writable(path: str, flag: str) -> None:
         os.remove(probe)
     except OSError as e:
         raise InputError(f"{flag} {path}: cannot write to {folder} ({e.strerror})") from None
+
+
+def check_save(config, lock_path: str) -> None:
+    """InputError unless --save names a writable file that is neither one of the run's own files nor the
+    checkpoint of a run in another folder (which --overwrite would delete)."""
+    check_writable(config.save, "--save")
+    own = [os.path.join(config.logdir, f) for f in (*OUTPUTS, *DERIVED)] + [lock_path]
+    if any(os.path.realpath(config.save) == os.path.realpath(p) for p in own):
+        raise InputError(f"--save {config.save} is one of the run's own files: name another, e.g. model.npz")
+    folder, owner = os.path.dirname(os.path.abspath(config.save)), None
+    if os.path.realpath(folder) == os.path.realpath(config.logdir):
+        return  # a checkpoint in the run's own folder is its own, wherever the folder has moved
+    if os.path.isfile(os.path.join(folder, "config.json")) or lock_holder(os.path.join(folder, "LOCK")):
+        raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
+    if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
+        with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it
+            owner = read_checkpoint_config(config.save).get("logdir")
+    if owner and os.path.realpath(owner) != os.path.realpath(config.logdir):
+        raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another file")
 
 
 def check_outputs(config) -> None:
@@ -466,9 +495,19 @@ def read_checkpoint_config(path: str, env: str | None = None) -> dict:
     return stored
 
 
-def load_checkpoint(path: str, model: nets.ActorCritic, opt: nets.RMSProp | None, envs: Envs) -> dict[str, np.ndarray]:
-    """Load a checkpoint into model, optimizer and env statistics; -> its other arrays. InputError if unfit."""
-    read_checkpoint_config(path, envs.env_id)
+def load_checkpoint(
+    path: str, model: nets.ActorCritic, opt: nets.RMSProp | None, envs: Envs, config=None
+) -> dict[str, np.ndarray]:
+    """Load a checkpoint into model, optimizer and env statistics; -> its other arrays. InputError if unfit,
+    and for the --resume of ``config`` if the checkpoint is another run's (a setting of the run differs)."""
+    stored = read_checkpoint_config(path, envs.env_id)
+    if config is not None and config.resume:
+        ours = json.loads(json.dumps(dataclasses.asdict(config)))  # as stored: tuples as lists
+        own = set(ours) - RESUME_OVERRIDES - {"logdir", "save", "load", "resume", "overwrite"}
+        for k in sorted(own & set(stored)):
+            if stored[k] != ours[k]:
+                where = f"cannot resume {config.logdir}: {path} is another run's"
+                raise InputError(f"{where} ({k}: {stored[k]}, here {ours[k]})")
     try:
         extra = nets.load_checkpoint(path, model, opt)
     except ValueError as e:
@@ -478,24 +517,7 @@ def load_checkpoint(path: str, model: nets.ActorCritic, opt: nets.RMSProp | None
 
 
 # ----------------------------------------------------------------------------------------------
-# What the terminal shows at the start and the end of a run, and summary.json.
-
-
-def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: int) -> None:
-    """The run's first lines: its shape, the preset it got, replay memory, where a resume starts."""
-    target = "" if config.correction == "none" else f", correction {config.correction}"
-    print(f"A2CER on {config.env}: {config.nenvs} threads x {config.nsteps} steps, buffer {config.buffer}, "
-          f"sample {config.sample}{target}; outputs in {config.logdir}")  # fmt: skip
-    if preset_flags:
-        print(f"preset for {config.env} (--preset {config.preset}): {preset_flags} (a flag you give wins)")
-    per_update = config.nenvs * config.nsteps
-    if config.total_steps % per_update:
-        steps = -(-config.total_steps // per_update) * per_update
-        print(f"--total-steps {config.total_steps:,} is trained as {steps:,}: whole updates of {per_update} steps")
-    if replay is not None:
-        print(f"replay storage: {replay.data.nbytes / 2**10:,.0f} KiB, preallocated (stays flat)")
-    if config.resume:
-        print(f"resuming {config.logdir} at step {step:,} (episodes in flight restart)")
+# The end of a run: summary.json, and what the terminal says (cli.end_message).
 
 
 def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, signal_name: str | None) -> dict:
@@ -527,10 +549,11 @@ def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, si
     if not config.quiet or signal_name:  # how to go on is said even under --quiet
         total = summary["seconds_total"]  # None: resumed from an older checkpoint, so this part's seconds alone
         wall = f"{summary['seconds']:.0f} s, this part" if total is None else f"{total:.0f} s"
-        print(end_message(run.step, wall, len(recent), mean, threshold, first, signal_name))
-        print(f"outputs in {config.logdir}; plot them with: {python()} {typed_path(plots.__file__)} {config.logdir}")
+        print(cli.end_message(run.step, wall, len(recent), mean, threshold, first, signal_name))
+        plot = f"{cli.python()} {cli.typed_path(plots.__file__)} {config.logdir}"
+        print(f"outputs in {config.logdir}; plot them with: {plot}")
         if signal_name:
-            print(f"continue with: {python()} a2cer.py --resume {config.logdir}")
+            print(f"continue with: {cli.python()} a2cer.py --resume {config.logdir}")
     return summary
 
 
@@ -540,47 +563,3 @@ def solved_threshold(env: str) -> float | None:
     if env in plots.TABLE2_ENVS:
         return plots.TABLE2_ENVS[env][2]
     return check_env_id(env).reward_threshold
-
-
-def typed_path(path: str) -> str:
-    """``path`` as the user would type it: relative inside the current folder, else absolute."""
-    here = os.path.relpath(path)
-    return here if not here.startswith("..") else os.path.abspath(path)
-
-
-def python() -> str:
-    """This interpreter as the user would type it: ``.venv/bin/python`` inside the current folder, else its path."""
-    return typed_path(sys.executable)
-
-
-def end_message(
-    step: int, wall: str, count: int, mean: float | None, threshold: float | None, first: float | None,
-    signal_name: str | None = None,
-) -> str:  # fmt: skip
-    """The line that says how a run ended: ``mean`` of the last ``count`` (at most 100) episodes against the
-    env's reward ``threshold``, which the running mean first reached at step ``first``.
-
-    >>> end_message(400_000, "25 s", 100, 500.0, 475.0, 151_872)
-    'solved: running mean 500.0 >= 475 at step 400,000 (25 s), first at step 151,872'
-    >>> end_message(400_000, "25 s", 100, 9.4, 475.0, 245_160)
-    'not solved: running mean 9.4 < 475 at step 400,000 (25 s); it reached 475 at step 245,160, then fell'
-    >>> end_message(160, "0 s", 0, None, -110.0, None)
-    'done: 160 steps (0 s); no episode has finished yet: give more --total-steps'
-    >>> end_message(800, "0 s", 7, 21.3, 475.0, None)
-    'done: 800 steps (0 s); mean return of the 7 episodes so far 21.3 (the metric needs 100)'
-    """
-    if signal_name:
-        head = f"stopped by {signal_name} at step {step:,} ({wall}): checkpoint written, logs flushed"
-        return head if mean is None else f"{head}; running mean {mean:.1f}"
-    if mean is None:
-        return f"done: {step:,} steps ({wall}); no episode has finished yet: give more --total-steps"
-    if count < 100:
-        so_far = f"mean return of the {count} episodes so far {mean:.1f} (the metric needs 100)"
-        return f"done: {step:,} steps ({wall}); {so_far}"
-    at = f"at step {step:,} ({wall})"
-    if threshold is None:
-        return f"done: running mean of the last 100 episodes {mean:.1f} {at}"
-    if mean >= threshold:
-        return f"solved: running mean {mean:.1f} >= {threshold:g} {at}, first at step {first:,.0f}"
-    reached = f"; it reached {threshold:g} at step {first:,.0f}, then fell" if first is not None else ""
-    return f"not solved: running mean {mean:.1f} < {threshold:g} {at}{reached}"

@@ -267,6 +267,7 @@ def merge_summaries(old: str, new: str) -> str:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.error = lambda message: parser.exit(2, f"sweep.py: error: {message} (see --help)\n")  # one line
     parser.add_argument("--out", required=True, help="sweep folder; each run gets OUT/<env>/<setting>__seed<S>")
     parser.add_argument("--env", "--envs", dest="envs", nargs="+", help="Gymnasium ids (with --table2: a subset)")
     parser.add_argument(
@@ -303,6 +304,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.envs = args.envs or list(plots.TABLE2_ENVS)
     elif not (args.envs and args.setting and args.total_steps):
         parser.error("give --env, --setting (one or more) and --total-steps, or --table2")
+    for text in [*(args.setting or []), args.flags]:
+        try:
+            shlex.split(text)
+        except ValueError as e:  # an unclosed quote
+            parser.error(f"cannot split {text!r} into a2cer.py flags ({e})")
     return args
 
 

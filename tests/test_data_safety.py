@@ -212,3 +212,128 @@ def test_closing_the_terminal_checkpoints_and_says_how_to_go_on_even_quiet(tmp_p
     assert "stopped by SIGHUP" in out and "a2cer.py --resume" in out
     assert json.loads((logdir / "summary.json").read_text())["signal"] == "SIGHUP"
     assert (logdir / "model.npz").exists() and not (logdir / "LOCK").exists()
+
+
+# From an adversarial review: each of these failed on the code before its fix.
+
+
+def test_resume_accepts_a_repeated_no_overwrite(run_folder):
+    out = cli("--resume", str(run_folder), "--no-overwrite", "--total-steps", "480", "--quiet")
+    assert out.returncode == 0, out.stderr  # was a TypeError traceback (overwrite given twice)
+
+
+@pytest.mark.parametrize("target", ["sub", "config.json", "progress.csv", "LOCK"])
+def test_save_as_a_folder_or_a_file_of_the_run_is_refused_and_overwrite_removes_nothing(run_folder, target):
+    before = files_of(run_folder)
+    (run_folder / "sub").mkdir()
+    out = cli("--total-steps", "400", "--logdir", str(run_folder), "--save", str(run_folder / target), "--overwrite")
+    message = "is a folder: name a file" if target == "sub" else "is one of the run's own files"
+    assert_one_line_error(out, message)
+    (run_folder / "sub").rmdir()
+    assert files_of(run_folder) == before
+
+
+def test_save_into_the_folder_of_another_run_is_refused(run_folder, tmp_path):
+    before = files_of(run_folder)
+    out = cli(
+        "--total-steps", "400", "--logdir", str(tmp_path / "z"), "--save", str(run_folder / "model.npz"), "--overwrite"
+    )
+    assert_one_line_error(out, "is in the folder of another run")
+    assert files_of(run_folder) == before and not (tmp_path / "z").exists()
+
+
+def test_overwrite_keeps_another_runs_checkpoint_and_resume_refuses_one_written_over(tmp_path):
+    shared = str(tmp_path / "shared.npz")
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "a"), "--save", shared, "--quiet")
+    assert out.returncode == 0, out.stderr
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "b"), "--save", shared, "--overwrite")
+    assert_one_line_error(out, f"--save {shared} is the checkpoint of the run in {tmp_path / 'a'}")
+    out = cli("--total-steps", "400", "--seed", "2", "--logdir", str(tmp_path / "b"), "--quiet")
+    assert out.returncode == 0, out.stderr
+    shutil.copy(tmp_path / "b" / "model.npz", shared)  # as two runs started at once with one --save leave it
+    before = files_of(tmp_path / "a")
+    out = cli("--resume", str(tmp_path / "a"), "--total-steps", "800")
+    assert_one_line_error(out, f"{shared} is another run's (seed: 2, here 1)")
+    assert files_of(tmp_path / "a") == before
+
+
+def test_a_relative_save_outside_the_folder_is_found_from_another_working_folder(tmp_path):
+    home, elsewhere = tmp_path / "home", tmp_path / "elsewhere"
+    (home / "models").mkdir(parents=True)
+    elsewhere.mkdir()
+    out = cli("--total-steps", "400", "--logdir", "runs/x", "--save", "models/m.npz", "--quiet", cwd=home)
+    assert out.returncode == 0, out.stderr
+    out = cli("--resume", str(home / "runs" / "x"), "--total-steps", "800", "--quiet", cwd=elsewhere)
+    assert out.returncode == 0, out.stderr
+    assert runs.read_checkpoint_config(str(home / "models" / "m.npz"))["total_steps"] == 800
+    assert os.listdir(elsewhere) == []
+
+
+@pytest.mark.parametrize("broken", ["progress.csv", "monitor.csv"])
+def test_a_resume_refused_for_a_broken_log_writes_nothing(run_folder, broken):
+    (run_folder / broken).write_text("not,a,log\n")
+    before = files_of(run_folder)
+    out = cli("--resume", str(run_folder), "--total-steps", "800")
+    assert_one_line_error(out, f"{broken} is missing or malformed")
+    assert files_of(run_folder) == before  # config.json gained no resumed part, the other log kept its rows
+
+
+def test_resume_drops_a_row_cut_short_by_a_full_disk(run_folder):
+    monitor = run_folder / "monitor.csv"
+    rows = monitor.read_text().splitlines()
+    monitor.write_text("\n".join(rows) + "\n" + rows[-1][: len(rows[-1]) // 2])  # no newline: a torn row
+    out = cli("--resume", str(run_folder), "--total-steps", "800", "--quiet")
+    assert out.returncode == 0, out.stderr
+    lines = monitor.read_text().splitlines()
+    assert lines[: len(rows)] == rows and all(len(line.split(",")) == 5 for line in lines[1:])
+
+
+def test_a_log_that_cannot_be_written_names_the_last_good_checkpoint(run_folder):
+    config = a2cer.cli.config_from_dict(a2cer.Config, runs.stored_settings(str(run_folder), {}), resume=True)
+    log = runs.RunLog(config, {}, resume_step=400)
+
+    class FullDisk:
+        name = str(run_folder / "monitor.csv")
+
+        def write(self, text):
+            raise OSError(28, "No space left on device")
+
+        def close(self):
+            pass
+
+    log.monitor.close()
+    log.monitor = FullDisk()
+    with pytest.raises(OSError, match=r"monitor.csv \(No space left on device\); the last good checkpoint is .* 400"):
+        log.episodes([(21.0, 21, 0, 420)])
+    log.close()
+
+
+def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):
+    config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
+    with runs.claim(config):
+        os.remove(tmp_path / "run" / "LOCK")  # removed by hand: the run still ends as it would
+    with runs.claim(config):
+        (tmp_path / "run" / "LOCK").write_text("1\n")  # another live process's (init's) lock now
+    assert (tmp_path / "run" / "LOCK").read_text() == "1\n"
+
+
+@pytest.mark.parametrize(
+    "command, message",
+    [
+        (["a2cer.py", "--seed", "-5"], "--seed must be 0 or more, got -5"),
+        (["a2cer.py", "--load", "MODEL", "--eval", "1", "--record", "FOLDER"], "is a folder: name a file"),
+        (["sweep.py", "--out", "OUT", "--env", "CartPole-v1", "--total-steps", "400", "--setting", "--buffer '5"],
+         "cannot split"),
+        (["plots.py", "RUN", "-o", "curves.csv"], "give a .png, .pdf, .svg or .jpg file"),
+        (["plots.py", "RUN", "-o", "NOFOLDER/curves.png"], "its folder does not exist"),
+    ],
+)  # fmt: skip
+def test_more_bad_input_is_one_line(run_folder, tmp_path, command, message):
+    (tmp_path / "folder.gif").mkdir()
+    names = {"MODEL": run_folder / "model.npz", "FOLDER": tmp_path / "folder.gif", "OUT": tmp_path / "sweep"}
+    names.update(RUN=run_folder, NOFOLDER=tmp_path / "none")
+    args = [str(names.get(a, a)) if a in names else a for a in command[1:]]
+    out = subprocess.run([sys.executable, os.path.join(ROOT, command[0]), *args], capture_output=True, text=True)
+    assert out.returncode == 2, (out.returncode, out.stderr)
+    assert message in out.stderr and "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "sweep").exists() and sorted(os.listdir(tmp_path)) == ["folder.gif", "home"]

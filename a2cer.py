@@ -16,7 +16,7 @@ one network (``nets.py``), so "synchronize thread-specific parameters" is implic
    minibatch's steps, one RMSProp step ("Replay the mini-batch and update the network") -> ``learn``
 
 ``train`` is the loop around them (``train(preset_config("CartPole-v1", total_steps=20_000))`` from Python).
-Beside it: run files, checkpoints (``runs.py``); presets, checks, ``--help`` (``cli.py``); ``evaluation.py``.
+Beside it: run files, checkpoints (``runs.py``); presets, checks, ``--help``, the start and end lines (``cli.py``).
 """
 
 from __future__ import annotations

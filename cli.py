@@ -1,4 +1,5 @@
-"""The command line of a2cer.py: per-environment presets, the check of every setting, and ``--help``.
+"""The command line of a2cer.py: per-environment presets, the check of every setting, ``--help``, and what the
+terminal shows at the start and the end of a run.
 
 ``--help`` lists the flags in the paper's order (Algorithm 1; replay, Sec. III-B; networks and
 optimiser; environment; run outputs; evaluation), each with the docstring of its ``Config`` field and

@@ -202,12 +202,15 @@ def test_replay_samples_without_replacement_from_the_own_thread(cartpole):
     assert seen == set(range(8))
 
 
-def test_replay_gives_all_while_fewer_are_stored(cartpole):
+@pytest.mark.parametrize("prioritized", [True, False])
+def test_replay_gives_all_while_fewer_are_stored(cartpole, prioritized):
     buf = ReplayBuffer(10, 3, 2, cartpole)
-    for tag in range(3):
+    for tag in (1, 2, 3):  # tags from 1: an empty slot (all zeros) would read as tag 0, thread 0
         buf.add(tagged(cartpole, 3, 2, tag))
-    tags, _ = ids(buf.sample(5, np.random.default_rng(0), True, 1.0))
-    assert tags.shape == (3, 3) and all(sorted(row) == [0, 1, 2] for row in tags.tolist())
+    for seed in range(5):
+        tags, threads = ids(buf.sample(5, np.random.default_rng(seed), prioritized, 1.0))
+        assert tags.shape == (3, 3) and all(sorted(row) == [1, 2, 3] for row in tags.tolist())
+        assert (threads == np.arange(3)[:, None]).all()  # each thread samples its own row only
 
 
 def test_replay_state_round_trips_and_refuses_another_shape(cartpole):
@@ -899,3 +902,124 @@ def test_a_config_from_python_with_a_choice_that_does_not_exist_is_refused(field
     # argparse refuses these on the command line; a Config built in Python reaches validate directly
     with pytest.raises(a2cer.InputError, match=f"--{field} must be one of .*, got '{value}'"):
         cli.validate(dataclasses.replace(Config(buffer=2, sample=1), **{field: value}))
+
+
+# From a review of which bugs the suite would miss (each test fails with the bug it names).
+
+
+def test_a_resume_restores_the_optimizer_the_statistics_and_reseeds_the_envs(tmp_path, monkeypatch):
+    # Bugs caught: RMSProp's accumulator or the obs / return statistics left fresh on resume (training goes on
+    # from other state, silently), and a resumed run replaying its first episodes (envs seeded as at the start).
+    saved, real_save = {}, runs.save_checkpoint
+
+    def keeping_a_copy(run):
+        real_save(run)
+        saved.update(opt=run.opt.state["all"].copy(), params=run.model.flat_params.copy(), update=run.update)
+        for name in ("obs_rms", "ret_rms"):
+            rms = getattr(run.envs, name)
+            saved[name] = (rms.mean.copy(), rms.var.copy(), rms.count)
+
+    monkeypatch.setattr(runs, "save_checkpoint", keeping_a_copy)
+    config = short_config(tmp_path, "ip", env="InvertedPendulum-v5", total_steps=1600, norm_reward=True, nenvs=4)
+    a2cer.train(config)
+    stored = runs.stored_settings(config.logdir, {})
+    run = a2cer.start_run(a2cer.resolve(cli.config_from_dict(Config, stored, resume=True, total_steps=3200)))
+    try:
+        assert run.update == saved["update"] == 80
+        np.testing.assert_array_equal(run.model.flat_params, saved["params"])
+        np.testing.assert_array_equal(run.opt.state["all"], saved["opt"])
+        assert not (saved["opt"] == 1.0).all()  # TensorFlow's RMSProp starts at 1: the state has moved
+        for name in ("obs_rms", "ret_rms"):
+            rms = getattr(run.envs, name)
+            np.testing.assert_array_equal(rms.mean, saved[name][0], err_msg=name)
+            np.testing.assert_array_equal(rms.var, saved[name][1], err_msg=name)
+            assert rms.count == saved[name][2] > 1
+        first = Envs("InvertedPendulum-v5", 4, seed=config.seed + 80).reset()
+        np.testing.assert_array_equal(run.obs, first)  # seed + update: fresh episodes, not the first ones again
+        assert not np.array_equal(run.obs, Envs("InvertedPendulum-v5", 4, seed=config.seed).reset())
+    finally:
+        run.envs.close()
+
+
+def test_evaluation_acts_on_the_normalised_observations(tmp_path, monkeypatch):
+    # Bug caught: --eval feeding raw observations to a network trained on normalised ones.
+    summary = a2cer.train(short_config(tmp_path, "ip", env="InvertedPendulum-v5", total_steps=800))
+    with np.load(summary["model"]) as data:
+        mean, var = data["obs_rms/mean"], data["obs_rms/var"]
+    seen, real_policy = [], nets.ActorCritic.policy
+
+    def recording(self, obs):
+        seen.append(obs.copy())
+        return real_policy(self, obs)
+
+    monkeypatch.setattr(nets.ActorCritic, "policy", recording)
+    real_step, raw = Envs.step, []
+
+    def keeping_raw(self, actions):
+        result = real_step(self, actions)
+        raw.append(result.obs.copy())
+        return result
+
+    monkeypatch.setattr(Envs, "step", keeping_raw)
+    config, envs, model = a2cer.load_policy(summary["model"], 3, seed=5)
+    first = envs.reset()
+    returns = __import__("evaluation").evaluate(envs, model, 5)
+    assert len(returns) == 5  # the quota: 2, 2, 1 episodes of the 3 envs
+    z = np.clip((first - mean) / np.sqrt(var + 1e-8), -10.0, 10.0)  # envs.Envs.OBS_CLIP
+    np.testing.assert_allclose(seen[0], z, rtol=1e-12)
+    np.testing.assert_allclose(seen[1], np.clip((raw[0] - mean) / np.sqrt(var + 1e-8), -10.0, 10.0), rtol=1e-12)
+    assert not np.allclose(seen[0], first)
+
+
+def test_the_lr_schedule_reaches_the_optimizer(tmp_path, monkeypatch):
+    # Bug caught: learning_rate() computed but never given to RMSProp (a linear schedule that stays constant).
+    used, real_step = [], nets.RMSProp.step
+
+    def recording(self, grads):
+        used.append(self.lr)
+        real_step(self, grads)
+
+    monkeypatch.setattr(nets.RMSProp, "step", recording)
+    a2cer.train(short_config(tmp_path, "lin", lr=1e-3, lr_schedule="linear", nenvs=2, nsteps=5, total_steps=40))
+    np.testing.assert_allclose(used, [1e-3 * (1 - u / 4) for u in range(4)], rtol=1e-12)  # lr (1 - (u - 1) / n)
+
+
+def test_learn_clips_the_gradient_norm_to_max_grad_norm():
+    # Bug caught: clipping skipped (a large-return batch takes a full-size step). Returns of 1e3 give a gradient
+    # norm far above 0.5; after learn the stored gradient has norm 0.5 exactly (to rounding).
+    config = a2cer.preset_config("CartPole-v1", nenvs=4, dtype="float64", max_grad_norm=0.5)
+    envs, model, seg = collected(config)
+    seg.returns[:] = 1e3
+    stats = a2cer.learn(model, a2cer.make_optimizer(model, config), envs, seg, config)
+    assert stats["grad_norm"] > 100
+    assert np.linalg.norm(model.flat_grads) == pytest.approx(0.5, rel=1e-6)
+    envs.close()
+
+
+def test_vtrace_advantages_reach_the_loss(monkeypatch):
+    # Bug caught: learn() passing V-trace's targets but not its advantages (the loss would use R - V instead of
+    # rho (r + gamma v_{s+1} - V)); off-policy with lam 0.9 the two differ.
+    config = a2cer.preset_config("CartPole-v1", nenvs=4, dtype="float64", correction="vtrace", gae_lambda=0.9)
+    envs, model, seg = collected(config)
+    seg.logp[:] += 0.5 * np.random.default_rng(1).standard_normal(seg.logp.shape)  # another behaviour policy
+    n, m, t = seg.rewards.shape  # the targets of the network before the update
+    head, values = model.forward(envs.normalize_obs(seg.obs).reshape(-1, *envs.obs_shape))
+    logp = model.dist(head.reshape(n, m, t + 1, -1)[:, :, :-1].reshape(n * m * t, -1)).log_prob(seg.actions.ravel())
+    done = (seg.terminated, seg.truncated)
+    vs, adv, rho = vtrace(seg.rewards, values.reshape(n, m, t + 1), *done, logp.reshape(n, m, t) - seg.logp, 0.99, 0.9)
+    calls = loss_calls(monkeypatch)
+    a2cer.learn(model, a2cer.make_optimizer(model, config), envs, seg, config)
+    np.testing.assert_allclose(calls[0]["advantages"], adv[seg.valid], rtol=1e-12)
+    assert not np.allclose(calls[0]["advantages"], (vs - values.reshape(n, m, t + 1)[:, :, :-1])[seg.valid])
+    envs.close()
+
+
+def test_explained_variance_against_numpy_and_a_perfect_critic():
+    # Bug caught: a wrong explained variance in progress.csv (it is logged only): 1 - Var(R - V) / Var(R).
+    model = nets.ActorCritic(4, "discrete", 2, np.random.default_rng(0), dtype=np.float64)
+    obs, actions = np.random.default_rng(1).standard_normal((50, 4)), np.arange(50) % 2
+    _, values = model.forward(obs)
+    returns = values + np.random.default_rng(2).standard_normal(50)
+    info = nets.a2c_loss(model, obs, actions, returns)
+    assert info.explained_variance == pytest.approx(1 - np.var(returns - values) / np.var(returns), rel=1e-12)
+    assert nets.a2c_loss(model, obs, actions, values.copy()).explained_variance == pytest.approx(1.0)

@@ -1023,3 +1023,33 @@ def test_explained_variance_against_numpy_and_a_perfect_critic():
     info = nets.a2c_loss(model, obs, actions, returns)
     assert info.explained_variance == pytest.approx(1 - np.var(returns - values) / np.var(returns), rel=1e-12)
     assert nets.a2c_loss(model, obs, actions, values.copy()).explained_variance == pytest.approx(1.0)
+
+
+def test_observation_statistics_take_the_acted_steps_after_the_update(tmp_path, monkeypatch):
+    # Bugs caught: the statistics updated before learn() (the update would normalise with other statistics than
+    # acting and the stored log-probabilities used), or fed the bootstrap row s_T too (counted twice).
+    config = a2cer.resolve(short_config(tmp_path, "cp", norm_obs=True, nenvs=4))
+    run, events, acted = a2cer.start_run(config), [], []
+    real_loss, real_stats = nets.a2c_loss, Envs.update_obs_stats
+
+    def loss(*args, **kw):
+        events.append(("loss", run.envs.obs_rms.count))
+        return real_loss(*args, **kw)
+
+    def stats(self, obs):
+        events.append(("stats", self.obs_rms.count))
+        acted.append(run.seg.obs[:, 0, :-1].reshape(-1, 4).copy())
+        real_stats(self, obs)
+
+    monkeypatch.setattr(nets, "a2c_loss", loss)
+    monkeypatch.setattr(Envs, "update_obs_stats", stats)
+    for _ in range(3):
+        a2cer.update_once(run)
+    counts = [1e-4, 1e-4 + 20, 1e-4 + 40]  # 4 threads x 5 steps a update, after a prior count of 1e-4
+    assert events == [(e, pytest.approx(c)) for c in counts for e in ("loss", "stats")]
+    every = np.concatenate(acted)  # (60, 4): the steps acted on, no s_T rows
+    n, prior = len(every), 1e-4  # pooled with the prior (mean 0, variance 1, count 1e-4): plain sums, not Chan's
+    mean = every.sum(0) / (n + prior)
+    np.testing.assert_allclose(run.envs.obs_rms.mean, mean, rtol=1e-9)
+    np.testing.assert_allclose(run.envs.obs_rms.var, (prior + (every**2).sum(0)) / (n + prior) - mean**2, rtol=1e-7)
+    run.envs.close()

@@ -54,10 +54,11 @@ def test_normalize_obs_is_the_clipped_z_score_of_the_running_statistics():
     envs = Envs("CartPole-v1", 2, seed=0, norm_obs=True)
     data = np.random.default_rng(3).normal([1.0, -2.0, 0.5, 4.0], [1.0, 3.0, 0.1, 2.0], (500, 4))
     envs.update_obs_stats(data)
-    obs = np.array([[1.0, -2.0, 0.5, 4.0], [100.0, 0.0, -100.0, 4.0]])
-    z = (obs - data.mean(0)) / data.std(0)
-    np.testing.assert_allclose(envs.normalize_obs(obs), np.clip(z, -10, 10), rtol=1e-3, atol=1e-3)
-    assert envs.normalize_obs(obs)[1, 0] == 10.0 and envs.normalize_obs(obs)[1, 2] == -10.0
+    spread = data.mean(0) + np.array([[-3.0], [-1.0], [0.5], [2.5]]) * data.std(0)  # inside the clip, off the mean
+    obs = np.vstack([spread, [[100.0, 0.0, -100.0, 4.0]]])
+    z = (obs - data.mean(0)) / data.std(0)  # the running statistics' prior (count 1e-4) moves them by up to 2e-5
+    np.testing.assert_allclose(envs.normalize_obs(obs), np.clip(z, -10, 10), rtol=1e-4, atol=1e-6)
+    assert envs.normalize_obs(obs)[4, 0] == 10.0 and envs.normalize_obs(obs)[4, 2] == -10.0
     assert Envs("CartPole-v1", 1, seed=0).normalize_obs(obs) is obs  # without --norm-obs: unchanged
     envs.close()
 

@@ -343,6 +343,25 @@ def test_tf_like_rmsprop_matches_its_formula():
     np.testing.assert_allclose(params["a"], expected, rtol=1e-12)
 
 
+@pytest.mark.parametrize("tf_like", [False, True])
+def test_rmsprop_against_its_closed_form_for_a_constant_gradient(tf_like):
+    # Not the recursion again: for a constant gradient g the average after s steps is v_s = a^s v_0 + (1 - a^s) g^2
+    # (v_0 = 0 in PyTorch's form, 1 in TensorFlow's), so theta moves by lr g / (sqrt(v_s) + eps) or
+    # lr g / sqrt(v_s + eps) at step s. A swapped alpha and 1 - alpha, or eps on the wrong side, fails this.
+    g, lr, a, eps, steps = np.array([0.3, -2.0, 5.0]), 0.01, 0.9, 1e-5, 6
+    params = {"w": np.zeros(3)}
+    opt = nets.RMSProp(params, lr=lr, alpha=a, eps=eps, tf_like=tf_like)
+    for _ in range(steps):
+        opt.step({"w": g.copy()})
+    v0 = 1.0 if tf_like else 0.0
+    v = [a**s * v0 + (1 - a**s) * g**2 for s in range(1, steps + 1)]
+    moves = [lr * g / (np.sqrt(vs + eps) if tf_like else np.sqrt(vs) + eps) for vs in v]
+    np.testing.assert_allclose(params["w"], -np.sum(moves, axis=0), rtol=1e-12)
+    np.testing.assert_allclose(opt.state["w"], v[-1], rtol=1e-12)
+    if not tf_like:  # PyTorch's first step: lr g / (sqrt(1 - alpha) |g| + eps), about lr sign(g) / sqrt(0.1)
+        assert abs(moves[0][2]) == pytest.approx(lr / np.sqrt(1 - a), rel=1e-5)
+
+
 def test_clip_grad_norm():
     rng = np.random.default_rng(0)
     grads = {"a": rng.standard_normal((4, 4)), "b": rng.standard_normal(3)}

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import io
 import json
 import os
 import re
@@ -188,6 +189,25 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
     return jobs
 
 
+def bad_setting(jobs: list[Job]) -> str | None:
+    """The first setting that a2cer.py would refuse (an unknown flag, a value out of range, an env it cannot make),
+    found before any run starts; -> its one-line message, or None."""
+    import a2cer  # its limit of one BLAS thread is what every run gets anyway
+
+    for job in {(j.env, j.setting): j for j in jobs}.values():
+        said = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(said):  # a2cer.py's parser prints its error, then exits 2
+                args = a2cer.cli.parse(a2cer.Config, job.flags)[0]
+            a2cer.cli.validate(a2cer.resolve(a2cer.preset_config(**args)))
+        except SystemExit:
+            said = said.getvalue().strip().removeprefix("a2cer.py: error: ").removesuffix(" (see --help)")
+            return f"--setting {job.setting!r}: {said} (see a2cer.py --help)"
+        except InputError as e:
+            return f"--setting {job.setting!r} on {job.env}: {e}"
+    return None
+
+
 def collapsed(returns: np.ndarray, window: int) -> bool:
     """A run that ends below half of its own best running mean (for negative returns, below twice it)."""
     rm = running_mean_full(returns, window)
@@ -329,6 +349,9 @@ def threshold(args: argparse.Namespace) -> Callable[[str], float | None]:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     all_jobs = make_jobs(args)
+    if message := bad_setting(all_jobs):
+        print(f"sweep.py: error: {message}", file=sys.stderr)
+        return 2
     jobs = [job for job in all_jobs if not finished(job)]
     print(f"{len(jobs)} runs to do ({len(all_jobs) - len(jobs)} already finished)", flush=True)
     if args.summary:  # a look at a sweep in progress: the finished runs only, summary.md left as it is

@@ -6,6 +6,8 @@ import json
 import os
 import re
 import shutil
+import subprocess
+import sys
 import tempfile
 import warnings
 
@@ -489,3 +491,19 @@ def test_the_readme_names_only_functions_that_exist():
         for part in name.split(".")[1:]:
             assert hasattr(obj, part), f"README names {name}, which does not exist"
             obj = getattr(obj, part)
+
+
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ("--buffr 5", "--setting '--buffr 5': unrecognized arguments: --buffr 5 (see a2cer.py --help)"),
+        ("--buffer -3", "--setting '--buffer -3' on CartPole-v1: --buffer must be 0 or more, got -3"),
+    ],
+)
+def test_a_sweep_refuses_a_bad_setting_before_any_run_starts(tmp_path, setting, message):
+    # Each run was started in turn: a typo in the last setting was found after the others had trained.
+    cmd = [sys.executable, os.path.join(ROOT, "sweep.py"), "--out", str(tmp_path / "sweep"), "--env", "CartPole-v1"]
+    cmd += ["--total-steps", "400", "--setting", "--buffer 0", "--setting", setting]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and out.stderr == f"sweep.py: error: {message}\n", out.stderr
+    assert not (tmp_path / "sweep").exists()

@@ -105,10 +105,14 @@ def record_gif(
     image = ax.imshow(frames[0])
     tmp = f"{gif}.tmp{os.getpid()}.gif"
     writer = PillowWriter(fps=max(1, fps // every))
-    with writer.saving(fig, tmp, dpi=100):
-        for frame in frames:
-            image.set_data(frame)
-            writer.grab_frame()
-    plt.close(fig)
-    os.replace(tmp, gif)
+    try:
+        with writer.saving(fig, tmp, dpi=100):
+            for frame in frames:
+                image.set_data(frame)
+                writer.grab_frame()
+        os.replace(tmp, gif)
+    finally:  # a full disk: no partial file left beside the GIF
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.remove(tmp)
     return len(frames)

@@ -264,9 +264,13 @@ def save_figure(fig, out: str) -> None:
     import matplotlib.pyplot as plt
 
     tmp = f"{out}.tmp{os.getpid()}{os.path.splitext(out)[1]}"
-    fig.savefig(tmp)
-    os.replace(tmp, out)
-    plt.close(fig)
+    try:
+        fig.savefig(tmp)
+        os.replace(tmp, out)
+    finally:  # a full disk: no partial file left beside the figure
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def pyplot():

@@ -16,7 +16,9 @@ import pytest
 from test_reliability import ROOT, assert_one_line_error, cli  # running a2cer.py as a user does
 
 import a2cer
+import evaluation
 import nets
+import plots
 import runs
 
 
@@ -337,3 +339,22 @@ def test_more_bad_input_is_one_line(run_folder, tmp_path, command, message):
     assert out.returncode == 2, (out.returncode, out.stderr)
     assert message in out.stderr and "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "sweep").exists() and sorted(os.listdir(tmp_path)) == ["folder.gif", "home"]
+
+
+def test_a_figure_or_gif_that_cannot_be_written_leaves_no_partial_file(run_folder, tmp_path, monkeypatch):
+    import matplotlib.animation
+
+    def full_disk(path):
+        with open(path, "wb") as f:
+            f.write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    fig = plots.pyplot().figure()
+    monkeypatch.setattr(fig, "savefig", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        plots.save_figure(fig, str(tmp_path / "curves.png"))
+    monkeypatch.setattr(matplotlib.animation.PillowWriter, "finish", lambda self: full_disk(self.outfile))
+    _, envs, model = a2cer.load_policy(str(run_folder / "model.npz"), 1, seed=1)
+    with pytest.raises(OSError, match="No space left"):
+        evaluation.record_gif(envs, model, False, str(tmp_path / "x.gif"), 1)
+    assert sorted(os.listdir(tmp_path)) == ["home"]  # neither the figure nor the GIF left a .tmp file

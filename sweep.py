@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import io
 import json
 import os
@@ -189,23 +190,40 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
     return jobs
 
 
-def bad_setting(jobs: list[Job]) -> str | None:
-    """The first setting that a2cer.py would refuse (an unknown flag, a value out of range, an env it cannot make),
+def bad_job(jobs: list[Job]) -> str | None:
+    """The first job that a2cer.py would refuse (an unknown flag, a value out of range, an env it cannot make), or
+    whose folder holds a run of other settings (another --flags: it would be taken as finished, or resumed),
     found before any run starts; -> its one-line message, or None."""
     import a2cer  # its limit of one BLAS thread is what every run gets anyway
 
-    for job in {(j.env, j.setting): j for j in jobs}.values():
+    for job in jobs:
         said = io.StringIO()
         try:
             with contextlib.redirect_stderr(said):  # a2cer.py's parser prints its error, then exits 2
                 args = a2cer.cli.parse(a2cer.Config, job.flags)[0]
-            a2cer.cli.validate(a2cer.resolve(a2cer.preset_config(**args)))
+            config = a2cer.resolve(a2cer.preset_config(**args))
+            a2cer.cli.validate(config)
         except SystemExit:
             said = said.getvalue().strip().removeprefix("a2cer.py: error: ").removesuffix(" (see --help)")
             return f"--setting {job.setting!r}: {said} (see a2cer.py --help)"
         except InputError as e:
             return f"--setting {job.setting!r} on {job.env}: {e}"
+        if differ := other_settings(job.run_dir, json.loads(json.dumps(dataclasses.asdict(config)))):
+            return f"{job.run_dir} holds a run with other settings ({differ}): give another --out"
     return None
+
+
+def other_settings(run_dir: str, wanted: dict) -> str | None:
+    """The settings in which the run in ``run_dir`` (its config.json) differs from ``wanted``, or None (no run there,
+    or the same; --total-steps and the logging intervals may differ: a finished run is trained on to more steps)."""
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            stored = json.load(f)["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # no run there yet (or not a readable one: a2cer.py refuses it in turn)
+    mutable = runs.RESUME_OVERRIDES | {"logdir", "save", "load", "resume", "overwrite"}
+    differ = [f"{k} {stored[k]}, not {v}" for k, v in wanted.items() if k not in mutable and stored.get(k, v) != v]
+    return "; ".join(differ) or None
 
 
 def collapsed(returns: np.ndarray, window: int) -> bool:
@@ -349,7 +367,7 @@ def threshold(args: argparse.Namespace) -> Callable[[str], float | None]:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     all_jobs = make_jobs(args)
-    if message := bad_setting(all_jobs):
+    if message := bad_job(all_jobs):
         print(f"sweep.py: error: {message}", file=sys.stderr)
         return 2
     jobs = [job for job in all_jobs if not finished(job)]

@@ -507,3 +507,18 @@ def test_a_sweep_refuses_a_bad_setting_before_any_run_starts(tmp_path, setting, 
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and out.stderr == f"sweep.py: error: {message}\n", out.stderr
     assert not (tmp_path / "sweep").exists()
+
+
+def test_a_sweep_with_other_flags_refuses_the_folders_of_the_earlier_one(tmp_path):
+    # Run folders are named by --setting alone: a second sweep into the same --out with other --flags took the
+    # first one's runs as its own finished ones.
+    cmd = [sys.executable, os.path.join(ROOT, "sweep.py"), "--out", str(tmp_path / "s"), "--env", "CartPole-v1"]
+    cmd += ["--total-steps", "400", "--seeds", "1", "--setting", "--buffer 4 --sample 2", "--workers", "1"]
+    assert subprocess.run(cmd, capture_output=True, text=True, timeout=300).returncode == 0
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and again.stdout.startswith("0 runs to do (1 already finished)"), again.stdout
+    other = subprocess.run([*cmd, "--flags", "--correction vtrace"], capture_output=True, text=True, timeout=300)
+    run = tmp_path / "s" / "CartPole-v1" / "buffer_4_sample_2__seed1"
+    assert other.returncode == 2 and other.stderr == (
+        f"sweep.py: error: {run} holds a run with other settings (correction none, not vtrace): give another --out\n"
+    ), other.stderr

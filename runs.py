@@ -289,6 +289,8 @@ def claim(config):
     """
     made, lock_path = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK")
     mine = f"{lock_path}.{os.getpid()}"
+    if os.path.exists(config.logdir) and not os.path.isdir(config.logdir):
+        raise InputError(f"--logdir {config.logdir} is a file, not a folder: choose another --logdir")
     try:
         os.makedirs(config.logdir, exist_ok=True)
         if os.path.exists(lock_path):
@@ -377,6 +379,8 @@ def check_outputs(config) -> None:
             raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save}")
         return
     existing = [p for p in output_paths(config) if os.path.exists(p)]
+    if existing == [config.save] and not config.overwrite:  # an empty folder, but a file where the checkpoint goes
+        raise InputError(f"--save {config.save} exists already: --overwrite replaces it, or choose another --save")
     if existing and not config.overwrite:
         raise InputError(
             f"{config.logdir} already holds a run: pass --resume {config.logdir} to continue it, "

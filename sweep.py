@@ -143,10 +143,13 @@ def with_real_paths(files: dict[str, bytes], run_dir: str) -> dict[str, bytes]:
 
 
 def run_local(jobs: list[Job], workers: int) -> Iterator[tuple[Job, int, dict[str, bytes]]]:
-    with ThreadPoolExecutor(max_workers=workers) as pool:
+    pool = ThreadPoolExecutor(max_workers=workers)
+    try:
         futures = {pool.submit(run_in_place, job): job for job in jobs}
         for future in as_completed(futures):
             yield (futures[future], *future.result())
+    finally:  # Ctrl-C: the runs going on checkpoint and stop (the signal reaches them too); no queued one starts
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def run_ray(jobs: list[Job], address: str) -> Iterator[tuple[Job, int, dict[str, bytes]]]:

@@ -358,3 +358,14 @@ def test_a_figure_or_gif_that_cannot_be_written_leaves_no_partial_file(run_folde
     with pytest.raises(OSError, match="No space left"):
         evaluation.record_gif(envs, model, False, str(tmp_path / "x.gif"), 1)
     assert sorted(os.listdir(tmp_path)) == ["home"]  # neither the figure nor the GIF left a .tmp file
+
+
+def test_a_logdir_that_is_a_file_and_a_save_that_exists_say_so(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "afile"))
+    assert_one_line_error(
+        out, f"--logdir {tmp_path / 'afile'} is a file, not a folder"
+    )  # was "just taken by another run"
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "new"), "--save", str(tmp_path / "afile"))
+    assert_one_line_error(out, f"--save {tmp_path / 'afile'} exists already")  # was "{logdir} already holds a run"
+    assert (tmp_path / "afile").read_text() == "x" and sorted(os.listdir(tmp_path)) == ["afile"]

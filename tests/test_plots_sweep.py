@@ -522,3 +522,18 @@ def test_a_sweep_with_other_flags_refuses_the_folders_of_the_earlier_one(tmp_pat
     assert other.returncode == 2 and other.stderr == (
         f"sweep.py: error: {run} holds a run with other settings (correction none, not vtrace): give another --out\n"
     ), other.stderr
+
+
+def test_a_stopped_local_sweep_starts_no_queued_run(tmp_path, monkeypatch):
+    # Ctrl-C reaches the runs going on (they checkpoint and stop) and the sweep; the queued runs started anyway.
+    started = []
+
+    def run_in_place(job):
+        started.append(job)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "run_in_place", run_in_place)
+    jobs = [sweep.Job("CartPole-v1", "--buffer 0", seed, [], str(tmp_path / str(seed))) for seed in range(4)]
+    with pytest.raises(KeyboardInterrupt):
+        list(sweep.run_local(jobs, workers=1))
+    assert len(started) == 1

@@ -146,7 +146,7 @@ def resolve(config: Config) -> Config:
     logdir = config.logdir or os.path.join("runs", f"{config.env}__{tag}__seed{config.seed}")
     norm_obs = is_mujoco(config.env) if config.norm_obs is None else config.norm_obs
     workers = is_atari(config.env) if config.workers is None else config.workers
-    save = os.path.abspath(config.save) if config.save else os.path.join(logdir, "model.npz")  # resumable anywhere
+    save = config.save or os.path.join(logdir, "model.npz")
     return dataclasses.replace(config, logdir=logdir, save=save, norm_obs=norm_obs, workers=workers)
 
 

@@ -410,6 +410,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"-o {args.out}: give a .png, .pdf, .svg or .jpg file")
     if args.out is not None and not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
         parser.error(f"-o {args.out}: its folder does not exist")
+    if args.out is not None and os.path.isdir(args.out):
+        parser.error(f"-o {args.out} is a folder: name a file in it")
     if args.out is None:  # beside the runs, never in the current folder
         folder = args.table2 or os.path.commonpath([os.path.abspath(r) for r in args.runs])
         args.out = os.path.join(os.path.relpath(folder), "table2.png" if args.table2 else "curves.png")

@@ -2,8 +2,8 @@
 
 One run writes four files into its ``--logdir`` (and the checkpoint, ``model.npz`` by default):
 
-    config.json    every setting, the preset applied, package versions, the BLAS kernels and thread count, git commit
-                   (and, once resumed, each earlier part's: ``earlier_parts``)
+    config.json    every setting, the preset applied, package versions, the BLAS kernels and thread count, git commit,
+                   the working folder (and, once resumed, each earlier part's: ``earlier_parts``)
     monitor.csv    one row per finished episode: return r, length l, wall time t, thread, env step
     progress.csv   one row per --log-interval updates: PROGRESS_FIELDS
     summary.json   written at the end: steps, episodes, the final running mean, the threshold (``solved_threshold``)
@@ -119,6 +119,7 @@ def run_info() -> dict:
             info[package] = None
     info["blas_core"] = blas_core()
     info["blas_threads"] = {k: v for k, v in sorted(os.environ.items()) if k.endswith("_NUM_THREADS")}
+    info["cwd"] = os.getcwd()  # where the run's relative paths start (a --resume from elsewhere finds them)
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
@@ -166,8 +167,12 @@ class RunLog:
             except (ValueError, KeyError, TypeError) as e:
                 raise InputError(f"cannot resume: {monitor_path} is malformed ({type(e).__name__}: {e})") from None
             files = {monitor_path: "\n".join(monitor) + "\n", progress_path: "\n".join(progress) + "\n"}
-        for path, text in {config_path: json.dumps(doc, indent=2) + "\n", **files}.items():
-            write_atomic(path, text)
+        order = {config_path: json.dumps(doc, indent=2) + "\n", **files}  # a resume: the logs first, config.json last
+        for path in order if resume_step is None else [*files, config_path]:
+            try:
+                write_atomic(path, order[path])
+            except OSError as e:  # a full disk at the start: what is still good
+                raise OSError(f"cannot write {path} ({e.strerror or e}); {last_checkpoint(config.save)}") from None
         self.episode_count = len(self.kept_returns)
         self.monitor = open(monitor_path, "a")
         self.progress = open(progress_path, "a")
@@ -289,7 +294,7 @@ def claim(config):
     """
     made, lock_path = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK")
     mine = f"{lock_path}.{os.getpid()}"
-    if os.path.exists(config.logdir) and not os.path.isdir(config.logdir):
+    if os.path.lexists(os.path.normpath(config.logdir)) and not os.path.isdir(config.logdir):
         raise InputError(f"--logdir {config.logdir} is a file, not a folder: choose another --logdir")
     try:
         os.makedirs(config.logdir, exist_ok=True)
@@ -367,7 +372,8 @@ def check_save(config, lock_path: str) -> None:
         raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
     if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
         with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it
-            owner = read_checkpoint_config(config.save).get("logdir")
+            stored = read_checkpoint_config(config.save)
+            owner = os.path.join(stored.get("cwd", ""), stored["logdir"])  # older checkpoints: relative to here
     if owner and os.path.realpath(owner) != os.path.realpath(config.logdir):
         raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another file")
 
@@ -431,18 +437,26 @@ def stored_settings(logdir: str, overrides: dict) -> dict:
     path = os.path.join(logdir, "config.json")
     try:
         with open(path) as f:
-            stored = json.load(f)["config"]
+            doc = json.load(f)
+        stored, base = doc["config"], doc.get("cwd") or os.getcwd()  # base: where its relative paths started
+        first = os.path.join(base, stored.get("logdir") or ".")
+        save = os.path.normpath(os.path.join(base, stored.get("save") or os.path.join(first, "model.npz")))
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise InputError(f"cannot resume {logdir}: no readable config.json ({type(e).__name__}: {e})") from None
-    same = {k: v for k, v in overrides.items() if stored.get(k) == (list(v) if isinstance(v, tuple) else v)}
-    changed = set(overrides) - RESUME_OVERRIDES - set(same)
+    inside = os.path.relpath(save, first)
+    save = os.path.join(logdir, inside) if not inside.startswith("..") else save  # the folder's own moves with it
+
+    def repeated(k, v) -> bool:  # a flag giving the stored value, or no start-time action (--overwrite, --load)
+        if k == "save":
+            return os.path.abspath(v) == os.path.abspath(save)
+        return (k in ("overwrite", "load") and not v) or stored.get(k) == (list(v) if isinstance(v, tuple) else v)
+
+    changed = {k for k, v in overrides.items() if not repeated(k, v)} - RESUME_OVERRIDES
     if changed:
         flags = ", ".join(sorted(cli.flag(k) for k in changed))
         allowed = ", ".join(sorted(cli.flag(k) for k in RESUME_OVERRIDES))
         raise InputError(f"--resume keeps the run's settings: {flags} cannot change (only {allowed} may)")
-    stored_save = os.path.relpath(stored.get("save") or "model.npz", stored.get("logdir") or ".")
-    inside = not stored_save.startswith("..") and not os.path.isabs(stored_save)
-    return {**stored, "logdir": logdir, "save": os.path.join(logdir, stored_save) if inside else stored["save"]}
+    return {**stored, "logdir": logdir, "save": save}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -456,7 +470,7 @@ def save_checkpoint(run) -> None:
     extra = {
         **run.envs.state_dict(),
         **(run.replay.state_dict() if run.replay is not None else {}),
-        "config": np.array(json.dumps(dataclasses.asdict(run.config))),
+        "config": np.array(json.dumps({**dataclasses.asdict(run.config), "cwd": os.getcwd()})),  # cwd: the paths' start
         "rng": np.array(json.dumps(run.rng.bit_generator.state)),
         "counters": np.array([run.step, run.update]),
         "seconds": np.array(total_seconds(run)),  # a resume adds its own to them

@@ -369,3 +369,57 @@ def test_a_logdir_that_is_a_file_and_a_save_that_exists_say_so(tmp_path):
     out = cli("--total-steps", "400", "--logdir", str(tmp_path / "new"), "--save", str(tmp_path / "afile"))
     assert_one_line_error(out, f"--save {tmp_path / 'afile'} exists already")  # was "{logdir} already holds a run"
     assert (tmp_path / "afile").read_text() == "x" and sorted(os.listdir(tmp_path)) == ["afile"]
+
+
+# From a re-test of those fixes.
+
+
+def test_resume_accepts_the_stored_save_and_overwrite_given_again(tmp_path):
+    home = tmp_path / "home"
+    (home / "models").mkdir(parents=True)
+    out = cli("--total-steps", "400", "--logdir", "k", "--save", "models/k.npz", "--overwrite", "--quiet", cwd=home)
+    assert out.returncode == 0, out.stderr
+    for extra in (["--save", "models/k.npz"], ["--no-overwrite"], ["--save", str(home / "models" / "k.npz")]):
+        out = cli("--resume", "k", "--total-steps", "800", *extra, "--quiet", cwd=home)
+        assert out.returncode == 0, (extra, out.stderr)  # a repeated --save, or no --overwrite, changes nothing
+    out = cli("--resume", "k", "--total-steps", "800", "--save", "models/other.npz", cwd=home)
+    assert_one_line_error(out, "--save cannot change")
+
+
+def test_another_runs_checkpoint_is_known_from_any_working_folder(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    (one / "x").mkdir(parents=True)
+    two.mkdir()
+    out = cli("--total-steps", "400", "--logdir", "a", "--save", "x/m.npz", "--quiet", cwd=one)
+    assert out.returncode == 0, out.stderr
+    before = (one / "x" / "m.npz").read_bytes()
+    out = cli("--total-steps", "400", "--logdir", "a", "--save", str(one / "x" / "m.npz"), "--overwrite", cwd=two)
+    assert_one_line_error(out, f"is the checkpoint of the run in {one / 'a'}")  # its "a" is not this "a"
+    assert (one / "x" / "m.npz").read_bytes() == before
+
+
+def test_a_resume_that_cannot_rewrite_its_logs_keeps_config_json(run_folder, monkeypatch):
+    config = a2cer.cli.config_from_dict(a2cer.Config, runs.stored_settings(str(run_folder), {}), resume=True)
+    before, real = files_of(run_folder), runs.write_atomic
+
+    def full_at_the_monitor(path, text):
+        if path.endswith("monitor.csv"):
+            raise OSError(28, "No space left on device")
+        real(path, text)
+
+    monkeypatch.setattr(runs, "write_atomic", full_at_the_monitor)
+    with pytest.raises(OSError, match=r"monitor.csv \(No space left on device\); the last good checkpoint is .* 400"):
+        runs.RunLog(config, {}, resume_step=400)
+    assert files_of(run_folder) == before  # config.json gained no phantom part
+
+
+def test_a_logdir_file_with_a_slash_and_a_plot_into_a_folder_say_so(run_folder, tmp_path):
+    (tmp_path / "afile").write_text("x")
+    out = cli("--total-steps", "400", "--logdir", f"{tmp_path / 'afile'}/")
+    assert_one_line_error(out, "is a file, not a folder")
+    (tmp_path / "pd.png").mkdir()
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "plots.py"), str(run_folder), "-o", str(tmp_path / "pd.png")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert out.returncode == 2 and "is a folder: name a file in it" in out.stderr and "Traceback" not in out.stderr

@@ -447,8 +447,8 @@ def stored_settings(logdir: str, overrides: dict) -> dict:
     save = os.path.join(logdir, inside) if not inside.startswith("..") else save  # the folder's own moves with it
 
     def repeated(k, v) -> bool:  # a flag giving the stored value, or no start-time action (--overwrite, --load)
-        if k == "save":
-            return os.path.abspath(v) == os.path.abspath(save)
+        if k in ("save", "logdir"):  # the same file or folder, named from here
+            return os.path.realpath(v) == os.path.realpath(save if k == "save" else logdir)
         return (k in ("overwrite", "load") and not v) or stored.get(k) == (list(v) if isinstance(v, tuple) else v)
 
     changed = {k for k, v in overrides.items() if not repeated(k, v)} - RESUME_OVERRIDES
@@ -526,6 +526,11 @@ def load_checkpoint(
             if stored[k] != ours[k]:
                 where = f"cannot resume {config.logdir}: {path} is another run's"
                 raise InputError(f"{where} ({k}: {stored[k]}, here {ours[k]})")
+        owner = os.path.normpath(os.path.join(stored.get("cwd", ""), stored["logdir"]))
+        outside = os.path.dirname(os.path.realpath(path)) != os.path.realpath(config.logdir)
+        if outside and "cwd" in stored and os.path.realpath(owner) != os.path.realpath(config.logdir):
+            if os.path.isfile(os.path.join(owner, "config.json")):  # a copy of that folder shares the checkpoint
+                raise InputError(f"cannot resume {config.logdir}: {path} is the checkpoint of {owner}: resume that run")
     try:
         extra = nets.load_checkpoint(path, model, opt)
     except ValueError as e:

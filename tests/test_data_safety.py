@@ -423,3 +423,22 @@ def test_a_logdir_file_with_a_slash_and_a_plot_into_a_folder_say_so(run_folder, 
         capture_output=True, text=True,
     )  # fmt: skip
     assert out.returncode == 2 and "is a folder: name a file in it" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_resume_from_elsewhere_with_a_repeated_logdir_and_a_copy_sharing_a_checkpoint(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    (one / "models").mkdir(parents=True)
+    two.mkdir()
+    out = cli("--total-steps", "400", "--logdir", "runs/r", "--save", "models/r.npz", "--quiet", cwd=one)
+    assert out.returncode == 0, out.stderr
+    out = cli("--total-steps", "400", "--logdir", "runs/r", "--seed", "7", "--quiet", cwd=two)
+    assert out.returncode == 0, out.stderr
+    theirs = files_of(two / "runs" / "r")
+    out = cli("--resume", str(one / "runs" / "r"), "--logdir", "runs/r", "--total-steps", "800", cwd=two)
+    assert_one_line_error(out, "--logdir cannot change")  # "runs/r" names another folder from here
+    assert files_of(two / "runs" / "r") == theirs
+    shutil.copytree(one / "runs" / "r", tmp_path / "copy")
+    checkpoint = (one / "models" / "r.npz").read_bytes()
+    out = cli("--resume", str(tmp_path / "copy"), "--total-steps", "800")
+    assert_one_line_error(out, f"models/r.npz is the checkpoint of {one / 'runs' / 'r'}: resume that run")
+    assert (one / "models" / "r.npz").read_bytes() == checkpoint

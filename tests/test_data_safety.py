@@ -26,6 +26,13 @@ def files_of(folder):
     return {p: (folder / p).read_bytes() for p in sorted(os.listdir(folder))}
 
 
+def run_from(folder, logdir, save, *flags):
+    """A 400-step CartPole run made from ``folder`` with a relative --logdir and --save (the save's folder made)."""
+    (folder / save).parent.mkdir(parents=True, exist_ok=True)
+    out = cli("--total-steps", "400", "--logdir", logdir, "--save", save, "--quiet", *flags, cwd=folder)
+    assert out.returncode == 0, out.stderr
+
+
 @pytest.fixture
 def run_folder(tmp_path):
     """A finished 400-step CartPole run, made from its own working folder with a relative --logdir."""
@@ -261,10 +268,8 @@ def test_overwrite_keeps_another_runs_checkpoint_and_resume_refuses_one_written_
 
 def test_a_relative_save_outside_the_folder_is_found_from_another_working_folder(tmp_path):
     home, elsewhere = tmp_path / "home", tmp_path / "elsewhere"
-    (home / "models").mkdir(parents=True)
     elsewhere.mkdir()
-    out = cli("--total-steps", "400", "--logdir", "runs/x", "--save", "models/m.npz", "--quiet", cwd=home)
-    assert out.returncode == 0, out.stderr
+    run_from(home, "runs/x", "models/m.npz")
     out = cli("--resume", str(home / "runs" / "x"), "--total-steps", "800", "--quiet", cwd=elsewhere)
     assert out.returncode == 0, out.stderr
     assert runs.read_checkpoint_config(str(home / "models" / "m.npz"))["total_steps"] == 800
@@ -376,9 +381,7 @@ def test_a_logdir_that_is_a_file_and_a_save_that_exists_say_so(tmp_path):
 
 def test_resume_accepts_the_stored_save_and_overwrite_given_again(tmp_path):
     home = tmp_path / "home"
-    (home / "models").mkdir(parents=True)
-    out = cli("--total-steps", "400", "--logdir", "k", "--save", "models/k.npz", "--overwrite", "--quiet", cwd=home)
-    assert out.returncode == 0, out.stderr
+    run_from(home, "k", "models/k.npz", "--overwrite")
     for extra in (["--save", "models/k.npz"], ["--no-overwrite"], ["--save", str(home / "models" / "k.npz")]):
         out = cli("--resume", "k", "--total-steps", "800", *extra, "--quiet", cwd=home)
         assert out.returncode == 0, (extra, out.stderr)  # a repeated --save, or no --overwrite, changes nothing
@@ -388,10 +391,8 @@ def test_resume_accepts_the_stored_save_and_overwrite_given_again(tmp_path):
 
 def test_another_runs_checkpoint_is_known_from_any_working_folder(tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
-    (one / "x").mkdir(parents=True)
     two.mkdir()
-    out = cli("--total-steps", "400", "--logdir", "a", "--save", "x/m.npz", "--quiet", cwd=one)
-    assert out.returncode == 0, out.stderr
+    run_from(one, "a", "x/m.npz")
     before = (one / "x" / "m.npz").read_bytes()
     out = cli("--total-steps", "400", "--logdir", "a", "--save", str(one / "x" / "m.npz"), "--overwrite", cwd=two)
     assert_one_line_error(out, f"is the checkpoint of the run in {one / 'a'}")  # its "a" is not this "a"
@@ -427,12 +428,8 @@ def test_a_logdir_file_with_a_slash_and_a_plot_into_a_folder_say_so(run_folder, 
 
 def test_resume_from_elsewhere_with_a_repeated_logdir_and_a_copy_sharing_a_checkpoint(tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
-    (one / "models").mkdir(parents=True)
-    two.mkdir()
-    out = cli("--total-steps", "400", "--logdir", "runs/r", "--save", "models/r.npz", "--quiet", cwd=one)
-    assert out.returncode == 0, out.stderr
-    out = cli("--total-steps", "400", "--logdir", "runs/r", "--seed", "7", "--quiet", cwd=two)
-    assert out.returncode == 0, out.stderr
+    run_from(one, "runs/r", "models/r.npz")
+    run_from(two, "runs/r", "runs/r/model.npz", "--seed", "7")
     theirs = files_of(two / "runs" / "r")
     out = cli("--resume", str(one / "runs" / "r"), "--logdir", "runs/r", "--total-steps", "800", cwd=two)
     assert_one_line_error(out, "--logdir cannot change")  # "runs/r" names another folder from here

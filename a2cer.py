@@ -459,7 +459,7 @@ def train(config: Config) -> dict:
                 runs.save_checkpoint(run)
             progress.show(run.step, recent, force=last)
         runs.save_checkpoint(run)
-    return runs.finish(config, run, log.episode_count, recent, progress, stop["signal"])
+        return runs.finish(config, run, log.episode_count, recent, progress, stop["signal"])  # lock, handlers held
 
 
 def load_policy(path: str, nenvs: int, seed: int, env: str | None = None) -> tuple[Config, Envs, nets.ActorCritic]:

@@ -225,6 +225,7 @@ class ProgressLine:
         self.total, self.quiet, self.start_step = total_steps, quiet, start_step
         self.tty = sys.stdout.isatty()
         self.t0 = self.last = time.time()
+        self.ended = False
 
     def steps_per_second(self, step: int) -> float:
         return (step - self.start_step) / max(time.time() - self.t0, 1e-9)
@@ -241,8 +242,10 @@ class ProgressLine:
         print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", flush=True)
 
     def done(self) -> None:
-        if self.tty and not self.quiet:
+        """End the redrawn line, once (``finish`` does before its last lines; the run's cleanup does too)."""
+        if self.tty and not self.quiet and not self.ended:
             print()
+        self.ended = True
 
 
 def progress_row(step: int, update: int, progress: ProgressLine, recent: deque, stats: dict) -> dict:
@@ -546,6 +549,7 @@ def load_checkpoint(
 def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, signal_name: str | None) -> dict:
     """Write summary.json for ``run`` (an ``a2cer.Run``) and say how it ended: solved or not, by the env's reward
     threshold. -> the summary."""
+    progress.done()
     threshold = solved_threshold(config.env)
     first = None
     if threshold is not None and episodes:

@@ -439,3 +439,30 @@ def test_resume_from_elsewhere_with_a_repeated_logdir_and_a_copy_sharing_a_check
     out = cli("--resume", str(tmp_path / "copy"), "--total-steps", "800")
     assert_one_line_error(out, f"models/r.npz is the checkpoint of {one / 'runs' / 'r'}: resume that run")
     assert (one / "models" / "r.npz").read_bytes() == checkpoint
+
+
+def test_a_second_signal_while_the_run_ends_still_writes_its_summary(tmp_path):
+    # The signal handlers were restored (and the LOCK released) before summary.json was written: a second Ctrl-C
+    # or SIGTERM in that moment killed the process with no summary and a stray summary.json.tmp file.
+    script = f"""
+import os, signal, sys
+sys.path.insert(0, {ROOT!r})
+import a2cer, runs
+real_finish = runs.finish
+def finish(*args, **kwargs):
+    assert os.path.exists(os.path.join({str(tmp_path / "run")!r}, "LOCK"))  # still held
+    os.kill(os.getpid(), signal.SIGTERM)
+    return real_finish(*args, **kwargs)
+runs.finish = finish
+summary = a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, quiet=True, logdir={str(tmp_path / "run")!r}))
+print("steps", summary["steps"])
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "steps 400", (out.returncode, out.stderr)
+    assert sorted(os.listdir(tmp_path / "run")) == [
+        "config.json",
+        "model.npz",
+        "monitor.csv",
+        "progress.csv",
+        "summary.json",
+    ]

@@ -14,6 +14,7 @@ import dataclasses
 import inspect
 import math
 import os
+import shlex
 import sys
 import textwrap
 import typing
@@ -336,9 +337,10 @@ def typed_path(path: str) -> str:
     return here if not here.startswith("..") else os.path.abspath(path)
 
 
-def python() -> str:
-    """This interpreter as the user would type it: ``.venv/bin/python`` inside the current folder, else its path."""
-    return typed_path(sys.executable)
+def command(script: str, *args: str) -> str:
+    """This interpreter running ``script`` with ``args``, as the user would paste it: paths relative inside the
+    current folder (``.venv/bin/python``), else absolute; every word quoted where the shell needs it."""
+    return " ".join(shlex.quote(word) for word in (typed_path(sys.executable), typed_path(script), *args))
 
 
 def end_message(

@@ -577,10 +577,10 @@ def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, si
         total = summary["seconds_total"]  # None: resumed from an older checkpoint, so this part's seconds alone
         wall = f"{summary['seconds']:.0f} s, this part" if total is None else f"{total:.0f} s"
         print(cli.end_message(run.step, wall, len(recent), mean, threshold, first, signal_name))
-        plot = f"{cli.python()} {cli.typed_path(plots.__file__)} {config.logdir}"
-        print(f"outputs in {config.logdir}; plot them with: {plot}")
+        print(f"outputs in {config.logdir}; plot them with: {cli.command(plots.__file__, config.logdir)}")
         if signal_name:
-            print(f"continue with: {cli.python()} a2cer.py --resume {config.logdir}")
+            a2cer_py = os.path.join(os.path.dirname(plots.__file__), "a2cer.py")
+            print(f"continue with: {cli.command(a2cer_py, '--resume', config.logdir)}")
     return summary
 
 

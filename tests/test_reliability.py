@@ -313,3 +313,18 @@ def test_nothing_non_finite_is_saved(tmp_path):
     with pytest.raises(FloatingPointError, match="v_head.W is not finite"):
         nets.save_checkpoint(str(tmp_path / "m.npz"), model, nets.RMSProp(model.params))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_printed_commands_run_as_pasted_with_spaces_in_the_path(tmp_path, monkeypatch, capsys):
+    # The plot and continue commands were printed unquoted ("continue with: python a2cer.py --resume my run"),
+    # and a2cer.py relative to the repository, not to the folder the user is in.
+    logdir = tmp_path / "my runs" / "cart pole"
+    monkeypatch.chdir(tmp_path)
+    summary = a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, logdir=str(logdir)))
+    plot = capsys.readouterr().out.split("plot them with: ")[1].splitlines()[0]
+    out = subprocess.run(plot, shell=True, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and (logdir / "curves.png").exists(), out.stderr
+    line = runs.cli.command(os.path.join(ROOT, "a2cer.py"), "--resume", str(logdir))
+    assert line.endswith(f"--resume '{logdir}'") and summary["steps"] == 400
+    out = subprocess.run(line + " --total-steps 480 --quiet", shell=True, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr

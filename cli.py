@@ -251,10 +251,14 @@ def config_from_dict(config_cls: type, stored: dict, **overrides):
 def parse(config_cls: type, argv: list[str] | None) -> tuple[dict, str | None, int | None, str | None]:
     """The flags given on the command line. -> (the Config fields given, --resume DIR, --eval, --record).
 
-    A malformed flag (``--total-steps abc``) is one line on stderr and exit 2, as every bad input.
+    A malformed flag (``--total-steps abc``) raises InputError, as every bad input: one line on stderr and exit 2.
     """
     parser = build_parser(config_cls)
-    parser.error = lambda message: parser.exit(2, f"a2cer.py: error: {message} (see --help)\n")
+
+    def malformed(message: str):
+        raise InputError(f"{message} (see --help)")
+
+    parser.error = malformed
     args = vars(parser.parse_args(argv))
     if "hidden" in args:
         args["hidden"] = tuple(args["hidden"])

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import io
 import json
 import os
 import re
@@ -43,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import cli
 import plots
 import runs
 from envs import InputError
@@ -200,15 +200,13 @@ def bad_job(jobs: list[Job]) -> str | None:
     import a2cer  # its limit of one BLAS thread is what every run gets anyway
 
     for job in jobs:
-        said = io.StringIO()
         try:
-            with contextlib.redirect_stderr(said):  # a2cer.py's parser prints its error, then exits 2
-                args = a2cer.cli.parse(a2cer.Config, job.flags)[0]
+            args = cli.parse(a2cer.Config, job.flags)[0]
+        except InputError as e:  # a malformed flag
+            return f"--setting {job.setting!r}: {str(e).removesuffix(' (see --help)')} (see a2cer.py --help)"
+        try:
             config = a2cer.resolve(a2cer.preset_config(**args))
-            a2cer.cli.validate(config)
-        except SystemExit:
-            said = said.getvalue().strip().removeprefix("a2cer.py: error: ").removesuffix(" (see --help)")
-            return f"--setting {job.setting!r}: {said} (see a2cer.py --help)"
+            cli.validate(config)
         except InputError as e:
             return f"--setting {job.setting!r} on {job.env}: {e}"
         if differ := other_settings(job.run_dir, json.loads(json.dumps(dataclasses.asdict(config)))):

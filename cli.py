@@ -12,6 +12,7 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import json
 import math
 import os
 import shlex
@@ -239,6 +240,10 @@ def build_parser(config_cls: type) -> argparse.ArgumentParser:
     return parser
 
 
+RESUME_OVERRIDES = {"total_steps", "quiet", "log_interval", "save_interval"}
+"""The settings that ``--resume`` may change; every other one is the run's own."""
+
+
 def config_from_dict(config_cls: type, stored: dict, **overrides):
     """A ``config_cls`` (a2cer.Config) from a config.json or checkpoint dict (lists back to tuples), with
     ``overrides``; fields of another version of the project are left out, missing ones get their defaults."""
@@ -246,6 +251,14 @@ def config_from_dict(config_cls: type, stored: dict, **overrides):
     values = {k: v for k, v in stored.items() if k in known}
     values["hidden"] = tuple(values.get("hidden", config_cls.hidden))
     return config_cls(**{**values, **overrides})
+
+
+def differing_settings(stored: dict, config) -> list[tuple[str, object, object]]:
+    """(setting, stored value, ``config``'s) where a stored config (config.json's, a checkpoint's) differs, in field
+    order: all but RESUME_OVERRIDES and where the run writes or how it starts (a key missing there is the same)."""
+    ours = json.loads(json.dumps(dataclasses.asdict(config)))  # as stored: tuples as lists
+    paths = {"logdir", "save", "load", "resume", "overwrite"}
+    return [(k, stored[k], v) for k, v in ours.items() if k not in RESUME_OVERRIDES | paths and stored.get(k, v) != v]
 
 
 def parse(config_cls: type, argv: list[str] | None) -> tuple[dict, str | None, int | None, str | None]:

@@ -42,9 +42,6 @@ PROGRESS_FIELDS = (
     "policy_loss value_loss entropy grad_norm explained_variance"
 ).split()
 
-RESUME_OVERRIDES = {"total_steps", "quiet", "log_interval", "save_interval"}
-"""The settings that ``--resume`` may change; every other one is the run's own."""
-
 
 def write_atomic(path: str, text: str) -> None:
     """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``."""
@@ -172,15 +169,15 @@ class RunLog:
             try:
                 write_atomic(path, order[path])
             except OSError as e:  # a full disk at the start: what is still good
-                raise OSError(f"cannot write {path} ({e.strerror or e}); {last_checkpoint(config.save)}") from None
+                raise write_failed(path, e, config.save) from None
         self.episode_count = len(self.kept_returns)
         self.monitor = open(monitor_path, "a")
         self.progress = open(progress_path, "a")
 
     def episodes(self, episodes: list[tuple[float, int, int, int]]) -> None:
         """monitor.csv rows for (return, length, thread, env step) of each finished episode."""
-        t = time.time() - self.t_start
-        if episodes:
+        if episodes:  # one write an update, at most
+            t = time.time() - self.t_start
             self.write(self.monitor, "".join(f"{r:.6g},{n},{t:.3f},{i},{step}\n" for r, n, i, step in episodes))
         self.episode_count += len(episodes)
 
@@ -195,7 +192,7 @@ class RunLog:
             f.write(text)
             f.flush()
         except OSError as e:
-            raise OSError(f"cannot write {f.name} ({e.strerror or e}); {last_checkpoint(self.save)}") from None
+            raise write_failed(f.name, e, self.save) from None
 
     def close(self) -> None:
         """Flush and close both files as far as the disk takes them (never hiding the error that ended a run)."""
@@ -375,8 +372,7 @@ def check_save(config, lock_path: str) -> None:
         raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
     if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
         with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it
-            stored = read_checkpoint_config(config.save)
-            owner = os.path.join(stored.get("cwd", ""), stored["logdir"])  # older checkpoints: relative to here
+            owner = checkpoint_owner(read_checkpoint_config(config.save))
     if owner and os.path.realpath(owner) != os.path.realpath(config.logdir):
         raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another file")
 
@@ -429,7 +425,7 @@ def check_resume(config, step: int, n_updates: int, update: int) -> dict | None:
 
 def stored_settings(logdir: str, overrides: dict) -> dict:
     """The settings in ``logdir``'s config.json, to continue that run: a flag in ``overrides`` may repeat a
-    stored value, but only RESUME_OVERRIDES may change. The run's files stay in ``logdir`` wherever it
+    stored value, but only cli.RESUME_OVERRIDES may change. The run's files stay in ``logdir`` wherever it
     was first made: its folder and a checkpoint inside it move with it."""
     if not os.path.isdir(logdir):
         parent = os.path.dirname(os.path.abspath(logdir))
@@ -454,10 +450,10 @@ def stored_settings(logdir: str, overrides: dict) -> dict:
             return os.path.realpath(v) == os.path.realpath(save if k == "save" else logdir)
         return (k in ("overwrite", "load") and not v) or stored.get(k) == (list(v) if isinstance(v, tuple) else v)
 
-    changed = {k for k, v in overrides.items() if not repeated(k, v)} - RESUME_OVERRIDES
+    changed = {k for k, v in overrides.items() if not repeated(k, v)} - cli.RESUME_OVERRIDES
     if changed:
         flags = ", ".join(sorted(cli.flag(k) for k in changed))
-        allowed = ", ".join(sorted(cli.flag(k) for k in RESUME_OVERRIDES))
+        allowed = ", ".join(sorted(cli.flag(k) for k in cli.RESUME_OVERRIDES))
         raise InputError(f"--resume keeps the run's settings: {flags} cannot change (only {allowed} may)")
     return {**stored, "logdir": logdir, "save": save}
 
@@ -481,14 +477,17 @@ def save_checkpoint(run) -> None:
     try:
         nets.save_checkpoint(run.config.save, run.model, run.opt, extra)
     except OSError as e:  # a full disk: say what could not be written and what is still good
-        raise OSError(
-            f"cannot write {run.config.save} ({e.strerror or e}); {last_checkpoint(run.config.save)}"
-        ) from None
+        raise write_failed(run.config.save, e, run.config.save) from None
 
 
 def total_seconds(run) -> float:
     """Wall seconds of ``run`` over all its parts; NaN when resumed from a checkpoint that did not record them."""
     return run.earlier_seconds + time.time() - run.started
+
+
+def write_failed(path: str, error: OSError, checkpoint: str) -> OSError:
+    """The error that ends a run when ``path`` cannot be written (a full disk): what failed, and where it resumes."""
+    return OSError(f"cannot write {path} ({error.strerror or error}); {last_checkpoint(checkpoint)}")
 
 
 def last_checkpoint(path: str) -> str:
@@ -498,6 +497,11 @@ def last_checkpoint(path: str) -> str:
             return f"the last good checkpoint is {path} at step {int(data['counters'][0]):,}: --resume goes on from it"
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
         return "no checkpoint was written before it"
+
+
+def checkpoint_owner(stored: dict) -> str:
+    """The run folder that wrote a checkpoint, from its stored config (older ones hold no cwd: relative to here)."""
+    return os.path.normpath(os.path.join(stored.get("cwd", ""), stored["logdir"]))
 
 
 def read_checkpoint_config(path: str, env: str | None = None) -> dict:
@@ -523,17 +527,16 @@ def load_checkpoint(
     and for the --resume of ``config`` if the checkpoint is another run's (a setting of the run differs)."""
     stored = read_checkpoint_config(path, envs.env_id)
     if config is not None and config.resume:
-        ours = json.loads(json.dumps(dataclasses.asdict(config)))  # as stored: tuples as lists
-        own = set(ours) - RESUME_OVERRIDES - {"logdir", "save", "load", "resume", "overwrite"}
-        for k in sorted(own & set(stored)):
-            if stored[k] != ours[k]:
-                where = f"cannot resume {config.logdir}: {path} is another run's"
-                raise InputError(f"{where} ({k}: {stored[k]}, here {ours[k]})")
-        owner = os.path.normpath(os.path.join(stored.get("cwd", ""), stored["logdir"]))
-        outside = os.path.dirname(os.path.realpath(path)) != os.path.realpath(config.logdir)
-        if outside and "cwd" in stored and os.path.realpath(owner) != os.path.realpath(config.logdir):
-            if os.path.isfile(os.path.join(owner, "config.json")):  # a copy of that folder shares the checkpoint
-                raise InputError(f"cannot resume {config.logdir}: {path} is the checkpoint of {owner}: resume that run")
+        if differ := sorted(cli.differing_settings(stored, config)):
+            k, theirs, ours = differ[0]
+            raise InputError(f"cannot resume {config.logdir}: {path} is another run's ({k}: {theirs}, here {ours})")
+        owner, here = checkpoint_owner(stored), os.path.realpath(config.logdir)
+        outside = os.path.dirname(os.path.realpath(path)) != here
+        shared = (
+            "cwd" in stored and os.path.realpath(owner) != here and os.path.isfile(os.path.join(owner, "config.json"))
+        )
+        if outside and shared:  # a copy of the folder that wrote it, sharing a checkpoint outside both
+            raise InputError(f"cannot resume {config.logdir}: {path} is the checkpoint of {owner}: resume that run")
     try:
         extra = nets.load_checkpoint(path, model, opt)
     except ValueError as e:

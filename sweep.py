@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import os
 import re
@@ -209,22 +208,20 @@ def bad_job(jobs: list[Job]) -> str | None:
             cli.validate(config)
         except InputError as e:
             return f"--setting {job.setting!r} on {job.env}: {e}"
-        if differ := other_settings(job.run_dir, json.loads(json.dumps(dataclasses.asdict(config)))):
+        if differ := other_settings(job.run_dir, config):
             return f"{job.run_dir} holds a run with other settings ({differ}): give another --out"
     return None
 
 
-def other_settings(run_dir: str, wanted: dict) -> str | None:
-    """The settings in which the run in ``run_dir`` (its config.json) differs from ``wanted``, or None (no run there,
+def other_settings(run_dir: str, config) -> str | None:
+    """The settings in which the run in ``run_dir`` (its config.json) differs from ``config``, or None (no run there,
     or the same; --total-steps and the logging intervals may differ: a finished run is trained on to more steps)."""
     try:
         with open(os.path.join(run_dir, "config.json")) as f:
             stored = json.load(f)["config"]
     except (OSError, ValueError, KeyError, TypeError):
         return None  # no run there yet (or not a readable one: a2cer.py refuses it in turn)
-    mutable = runs.RESUME_OVERRIDES | {"logdir", "save", "load", "resume", "overwrite"}
-    differ = [f"{k} {stored[k]}, not {v}" for k, v in wanted.items() if k not in mutable and stored.get(k, v) != v]
-    return "; ".join(differ) or None
+    return "; ".join(f"{k} {theirs}, not {ours}" for k, theirs, ours in cli.differing_settings(stored, config)) or None
 
 
 def collapsed(returns: np.ndarray, window: int) -> bool:

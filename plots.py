@@ -406,12 +406,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--at takes positive env steps, got {min(args.at)}")
     if bool(args.runs) == bool(args.table2):
         parser.error("give run directories or --table2 SWEEP_DIR (one of the two)")
-    if args.out is not None and os.path.splitext(args.out)[1].lower() not in (".png", ".pdf", ".svg", ".jpg"):
-        parser.error(f"-o {args.out}: give a .png, .pdf, .svg or .jpg file")
-    if args.out is not None and not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
-        parser.error(f"-o {args.out}: its folder does not exist")
-    if args.out is not None and os.path.isdir(args.out):
-        parser.error(f"-o {args.out} is a folder: name a file in it")
+    if args.out is not None:  # checked before a figure is drawn
+        if os.path.splitext(args.out)[1].lower() not in (".png", ".pdf", ".svg", ".jpg"):
+            parser.error(f"-o {args.out}: give a .png, .pdf, .svg or .jpg file")
+        if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
+            parser.error(f"-o {args.out}: its folder does not exist")
+        if os.path.isdir(args.out):
+            parser.error(f"-o {args.out} is a folder: name a file in it")
     if args.out is None:  # beside the runs, never in the current folder
         folder = args.table2 or os.path.commonpath([os.path.abspath(r) for r in args.runs])
         args.out = os.path.join(os.path.relpath(folder), "table2.png" if args.table2 else "curves.png")

@@ -438,12 +438,12 @@ def train(config: Config) -> dict:
         preset = {k: v for k, v in cli.preset_settings(config.env, config.preset).items() if getattr(config, k) == v}
         log = runs.RunLog(config, preset, resume_step=run.step if config.resume else None)
         cleanup.callback(log.close)
-        progress = runs.ProgressLine(run.n_updates * config.nenvs * config.nsteps, config.quiet, run.step)
+        progress = cli.ProgressLine(run.n_updates * config.nenvs * config.nsteps, config.quiet, run.step)
         cleanup.callback(progress.done)
         if not config.quiet:
             cli.print_start(config, cli.as_flags(preset), run.replay, run.step)
         recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C's running average (window 100: ours)
-        stop = runs.catch_stop_signals(cleanup)  # SIGINT, SIGTERM, SIGHUP: stop after this update, checkpointed
+        stop = cli.catch_stop_signals(cleanup)  # SIGINT, SIGTERM, SIGHUP: stop after this update, checkpointed
         while run.update < run.n_updates and stop["signal"] is None:  # Algorithm 1: for T < T_max
             try:
                 episodes, stats = update_once(run)

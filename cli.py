@@ -1,5 +1,5 @@
 """The command line of a2cer.py: per-environment presets, the check of every setting, ``--help``, and what the
-terminal shows at the start and the end of a run.
+terminal shows at the start of a run, while it trains (``ProgressLine``) and at its end, and its Ctrl-C.
 
 ``--help`` lists the flags in the paper's order (Algorithm 1; replay, Sec. III-B; networks and
 optimiser; environment; run outputs; evaluation), each with the docstring of its ``Config`` field and
@@ -10,16 +10,22 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
 import json
 import math
 import os
 import shlex
+import signal
 import sys
 import textwrap
+import time
 import typing
+from collections import deque
 from typing import Literal
+
+import numpy as np
 
 from envs import InputError, check_env_id, is_atari
 from replay import ReplayBuffer
@@ -391,3 +397,47 @@ def end_message(
         return f"solved: running mean {mean:.1f} >= {threshold:g} {at}, first at step {first:,.0f}"
     reached = f"; it reached {threshold:g} at step {first:,.0f}, then fell" if first is not None else ""
     return f"not solved: running mean {mean:.1f} < {threshold:g} {at}{reached}"
+
+
+class ProgressLine:
+    """One status line: redrawn in place on a terminal (every 0.5 s), a plain line every 10 s otherwise."""
+
+    def __init__(self, total_steps: int, quiet: bool, start_step: int = 0):
+        self.total, self.quiet, self.start_step = total_steps, quiet, start_step
+        self.tty = sys.stdout.isatty()
+        self.t0 = self.last = time.time()
+        self.ended = False
+
+    def steps_per_second(self, step: int) -> float:
+        return (step - self.start_step) / max(time.time() - self.t0, 1e-9)
+
+    def show(self, step: int, recent: deque, force: bool = False) -> None:
+        now = time.time()
+        if self.quiet or not (force or now - self.last >= (0.5 if self.tty else 10.0)):
+            return
+        self.last = now
+        sps = self.steps_per_second(step)
+        mean = f"{np.mean(recent):8.2f}" if recent else "     n/a"
+        eta = max(self.total - step, 0) / max(sps, 1e-9)
+        line = f"step {step:>10,}/{self.total:,}  {sps:7.0f} steps/s  return(100) {mean}  ETA {eta:6.0f}s"
+        print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", flush=True)
+
+    def done(self) -> None:
+        """End the redrawn line, once (``finish`` does before its last lines; the run's cleanup does too)."""
+        if self.tty and not self.quiet and not self.ended:
+            print()
+        self.ended = True
+
+
+def catch_stop_signals(cleanup: contextlib.ExitStack) -> dict:
+    """SIGINT, SIGTERM and SIGHUP set ``stop["signal"]`` (their name) instead of ending the process, so the loop
+    can end after the current update with a checkpoint. The old handlers return when ``cleanup`` closes.
+    """
+    stop: dict = {"signal": None}
+
+    def on_signal(signum, frame):
+        stop["signal"] = signal.Signals(signum).name
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: the terminal was closed
+        cleanup.callback(signal.signal, sig, signal.signal(sig, on_signal))
+    return stop

@@ -19,11 +19,11 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
+import fcntl
 import glob
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -215,37 +215,7 @@ def rows_until(path: str, header_lines: int, last_step: int) -> list[str]:
         raise InputError(f"cannot resume: {path} is missing or malformed ({type(e).__name__}: {e})") from None
 
 
-class ProgressLine:
-    """One status line: redrawn in place on a terminal (every 0.5 s), a plain line every 10 s otherwise."""
-
-    def __init__(self, total_steps: int, quiet: bool, start_step: int = 0):
-        self.total, self.quiet, self.start_step = total_steps, quiet, start_step
-        self.tty = sys.stdout.isatty()
-        self.t0 = self.last = time.time()
-        self.ended = False
-
-    def steps_per_second(self, step: int) -> float:
-        return (step - self.start_step) / max(time.time() - self.t0, 1e-9)
-
-    def show(self, step: int, recent: deque, force: bool = False) -> None:
-        now = time.time()
-        if self.quiet or not (force or now - self.last >= (0.5 if self.tty else 10.0)):
-            return
-        self.last = now
-        sps = self.steps_per_second(step)
-        mean = f"{np.mean(recent):8.2f}" if recent else "     n/a"
-        eta = max(self.total - step, 0) / max(sps, 1e-9)
-        line = f"step {step:>10,}/{self.total:,}  {sps:7.0f} steps/s  return(100) {mean}  ETA {eta:6.0f}s"
-        print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", flush=True)
-
-    def done(self) -> None:
-        """End the redrawn line, once (``finish`` does before its last lines; the run's cleanup does too)."""
-        if self.tty and not self.quiet and not self.ended:
-            print()
-        self.ended = True
-
-
-def progress_row(step: int, update: int, progress: ProgressLine, recent: deque, stats: dict) -> dict:
+def progress_row(step: int, update: int, progress: cli.ProgressLine, recent: deque, stats: dict) -> dict:
     """The PROGRESS_FIELDS of one progress.csv row: counters, speed, the last 100 returns, ``learn``'s stats."""
     r = np.array(recent) if recent else np.array([np.nan])
     return {
@@ -260,20 +230,6 @@ def progress_row(step: int, update: int, progress: ProgressLine, recent: deque, 
     }
 
 
-def catch_stop_signals(cleanup: contextlib.ExitStack) -> dict:
-    """SIGINT, SIGTERM and SIGHUP set ``stop["signal"]`` (their name) instead of ending the process, so the loop
-    can end after the current update with a checkpoint. The old handlers return when ``cleanup`` closes.
-    """
-    stop: dict = {"signal": None}
-
-    def on_signal(signum, frame):
-        stop["signal"] = signal.Signals(signum).name
-
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: the terminal was closed
-        cleanup.callback(signal.signal, sig, signal.signal(sig, on_signal))
-    return stop
-
-
 OUTPUTS = ("config.json", "monitor.csv", "progress.csv", "summary.json")  # and the checkpoint, --save
 DERIVED = ("curves.png",)  # made from OUTPUTS (plots.py's figure in the folder): --overwrite removes it too
 
@@ -285,45 +241,72 @@ def output_paths(config) -> list[str]:
 
 @contextlib.contextmanager
 def claim(config):
-    """Hold ``config.logdir`` for this run: a lock file with the process id, released however the run ends.
+    """Hold ``config.logdir`` for this run: its LOCK file, locked while the run lives, released however it ends.
 
     Checks, before anything is written or removed, that the folder can be written (making it is the
-    test), that no live process holds it (a stale lock of a killed process is taken over), that the
+    test), that no live process holds it (the lock of a killed process is taken over), that the
     checkpoint's folder can be written, and that it holds no earlier run unless --resume or --overwrite.
     Raises InputError saying what to do; folders it made are removed again if the run never starts.
     """
     made, lock_path = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK")
-    mine = f"{lock_path}.{os.getpid()}"
     if os.path.lexists(os.path.normpath(config.logdir)) and not os.path.isdir(config.logdir):
         raise InputError(f"--logdir {config.logdir} is a file, not a folder: choose another --logdir")
     try:
         os.makedirs(config.logdir, exist_ok=True)
-        if os.path.exists(lock_path):
-            holder = lock_holder(lock_path)
-            if holder is not None:
-                raise InputError(f"{config.logdir} is in use by process {holder}, a run: let it finish or stop it")
-            os.remove(lock_path)  # left by a process that is gone (kill -9)
-        with open(mine, "w") as f:
-            f.write(f"{os.getpid()}\n")
-        os.link(mine, lock_path)  # atomic, and the lock holds the pid from its first moment
-    except FileExistsError:
-        raise InputError(f"{config.logdir} was just taken by another run") from None
+        lock = take_lock(lock_path)
     except OSError as e:
         raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
-    finally:
-        with contextlib.suppress(OSError):
-            os.remove(mine)
+    if lock is None:
+        holder = f"process {pid}" if (pid := read_pid(lock_path)) else "another process"
+        raise InputError(f"{config.logdir} is in use by {holder}, a run: let it finish or stop it")
     try:
         check_save(config, lock_path)
         check_outputs(config)
+        remove_stale_temporaries(config)
         yield
     finally:
         with contextlib.suppress(OSError):  # a folder made read-only mid-run: its own error is the one shown
-            if lock_holder(lock_path) == os.getpid():  # not a lock another process holds now
-                os.remove(lock_path)
+            if os.path.samestat(os.fstat(lock), os.stat(lock_path)):  # still this run's file, not one made since
+                os.remove(lock_path)  # while locked: whoever locks the file next finds it gone (take_lock)
+        os.close(lock)
         for folder in made:  # deepest first: the folders this claim made, if nothing was written into them
             with contextlib.suppress(OSError):
                 os.rmdir(folder)
+
+
+def take_lock(lock_path: str) -> int | None:
+    """Lock ``lock_path`` (made if missing) and write this process's id into it. -> the open file, held for the
+    run, or None when a live process holds it. The lock is the kernel's (flock): it ends with its process, by
+    kill -9 too, and of two runs finding one stale LOCK only one gets it. A file removed by its holder as it was
+    opened is not the one in its place, which is locked instead; an ``is_locked`` probe is waited out."""
+    for attempt in range(10):
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        with contextlib.suppress(BlockingIOError, FileNotFoundError):
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if os.path.samestat(os.fstat(fd), os.stat(lock_path)):
+                os.ftruncate(fd, 0)
+                os.write(fd, f"{os.getpid()}\n".encode())
+                return fd
+        os.close(fd)
+        time.sleep(0.01 * attempt)
+    return None
+
+
+def remove_stale_temporaries(config) -> None:
+    """Remove the temporary files (``<output>.tmp<pid>``) that a run killed while writing an output left beside
+    it, a checkpoint's as large as the checkpoint: those whose process is gone."""
+    for path in output_paths(config):
+        for tmp in glob.glob(glob.escape(path) + ".tmp*"):
+            pid = tmp[len(path) + len(".tmp") :]
+            if not pid.isdigit():  # not one of ours
+                continue
+            try:
+                os.kill(int(pid), 0)  # signal 0 only asks whether the process exists
+            except ProcessLookupError:  # gone: the file is a left-over
+                with contextlib.suppress(OSError):
+                    os.remove(tmp)
+            except OSError:  # PermissionError: another user's live process
+                pass
 
 
 def missing_folders(path: str) -> list[str]:
@@ -335,14 +318,26 @@ def missing_folders(path: str) -> list[str]:
     return missing
 
 
-def lock_holder(lock_path: str) -> int | None:
-    """The live process id in a LOCK file, or None when that process is gone (or the file is unreadable)."""
+def is_locked(lock_path: str) -> bool:
+    """Whether a live run holds ``lock_path`` (a killed run's LOCK is not held): a shared lock, tried for a moment."""
     try:
-        pid = int(open(lock_path).read().strip())
-        os.kill(pid, 0)  # signal 0 only asks whether the process exists
-    except (OSError, ValueError):
-        return None
-    return pid
+        fd = os.open(lock_path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # granted when no run holds it; closing the file drops it
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
+def read_pid(lock_path: str) -> int | None:
+    """The process id a run wrote into its LOCK file, or None (no file, or nothing written yet)."""
+    with contextlib.suppress(OSError, ValueError):
+        return int(open(lock_path).read().strip())
+    return None
 
 
 def check_writable(path: str, flag: str) -> None:
@@ -368,7 +363,7 @@ def check_save(config, lock_path: str) -> None:
     folder, owner = os.path.dirname(os.path.abspath(config.save)), None
     if os.path.realpath(folder) == os.path.realpath(config.logdir):
         return  # a checkpoint in the run's own folder is its own, wherever the folder has moved
-    if os.path.isfile(os.path.join(folder, "config.json")) or lock_holder(os.path.join(folder, "LOCK")):
+    if os.path.isfile(os.path.join(folder, "config.json")) or is_locked(os.path.join(folder, "LOCK")):
         raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
     if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
         with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it
@@ -549,7 +544,7 @@ def load_checkpoint(
 # The end of a run: summary.json, and what the terminal says (cli.end_message).
 
 
-def finish(config, run, episodes: int, recent: deque, progress: ProgressLine, signal_name: str | None) -> dict:
+def finish(config, run, episodes: int, recent: deque, progress: cli.ProgressLine, signal_name: str | None) -> dict:
     """Write summary.json for ``run`` (an ``a2cer.Run``) and say how it ended: solved or not, by the env's reward
     threshold. -> the summary."""
     progress.done()

@@ -173,6 +173,19 @@ def test_a_stale_lock_of_a_killed_run_is_taken_over(run_folder):
     assert not (run_folder / "LOCK").exists()
 
 
+def test_the_temporary_files_of_a_killed_run_are_removed_when_the_folder_is_next_claimed(run_folder):
+    # kill -9 while a checkpoint (or config.json) was being written leaves its temporary file, as large as a checkpoint
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    left = [run_folder / f"model.npz.tmp{dead.pid}", run_folder / f"config.json.tmp{dead.pid}"]
+    kept = [run_folder / f"model.npz.tmp{os.getppid()}", run_folder / "model.npz.tmp.old"]  # a live process's; not ours
+    for path in left + kept:
+        path.write_bytes(b"partial")
+    out = cli("--resume", str(run_folder), "--total-steps", "480", "--quiet")
+    assert out.returncode == 0, out.stderr
+    assert [p.exists() for p in left + kept] == [False, False, True, True]
+
+
 def test_a_full_disk_names_the_last_good_checkpoint_and_resume_works_after(tmp_path, monkeypatch):
     logdir = tmp_path / "run"
     config = a2cer.preset_config("CartPole-v1", total_steps=4000, save_interval=20, quiet=True, logdir=str(logdir))
@@ -194,17 +207,38 @@ def test_a_full_disk_names_the_last_good_checkpoint_and_resume_works_after(tmp_p
     assert summary["steps"] == 4000
 
 
-def test_the_lock_holds_the_pid_from_its_first_moment(tmp_path, monkeypatch):
-    # An empty LOCK would look stale to a second run starting at the same instant: the lock is linked
-    # into place already written, so a second claim during the first one's is refused.
+def test_the_lock_is_the_kernels_and_holds_the_pid(tmp_path):
+    # A second claim, from another open file as another process makes, is refused while the first one holds.
     config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
     with runs.claim(config):
         assert (tmp_path / "run" / "LOCK").read_text().strip() == str(os.getpid())
         assert sorted(os.listdir(tmp_path / "run")) == ["LOCK"]  # no temporary file left beside it
+        assert runs.is_locked(str(tmp_path / "run" / "LOCK"))
         with pytest.raises(a2cer.InputError, match=f"is in use by process {os.getpid()}"):
             with runs.claim(config):
                 pass
     assert not (tmp_path / "run").exists()  # nothing was written: the folder it made is gone again
+
+
+def test_a_stale_lock_whose_pid_is_now_another_live_process_is_taken_over(run_folder):
+    # A killed run's LOCK keeps its pid, which the system may give to another process (after a reboot, say):
+    # the lock is the kernel's and ended with the run, so the folder is free whoever has that pid now.
+    (run_folder / "LOCK").write_text(f"{os.getppid()}\n")
+    out = cli("--resume", str(run_folder), "--total-steps", "480", "--quiet")
+    assert out.returncode == 0, out.stderr
+    assert not (run_folder / "LOCK").exists()
+
+
+def test_a_held_folder_is_refused_whatever_its_lock_file_reads(tmp_path):
+    # Two runs finding one stale LOCK both read a dead pid; the first takes the folder, and the second, on what
+    # it read, would take it too (it did when the pid in the file was the lock): the held lock refuses it.
+    config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
+    with runs.claim(config):
+        (tmp_path / "run" / "LOCK").write_text("999999999\n")  # no such process
+        with pytest.raises(a2cer.InputError, match="is in use by"):
+            with runs.claim(config):
+                pass
+        assert runs.is_locked(str(tmp_path / "run" / "LOCK"))
 
 
 def test_closing_the_terminal_checkpoints_and_says_how_to_go_on_even_quiet(tmp_path):
@@ -320,7 +354,8 @@ def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):
     with runs.claim(config):
         os.remove(tmp_path / "run" / "LOCK")  # removed by hand: the run still ends as it would
     with runs.claim(config):
-        (tmp_path / "run" / "LOCK").write_text("1\n")  # another live process's (init's) lock now
+        os.remove(tmp_path / "run" / "LOCK")
+        (tmp_path / "run" / "LOCK").write_text("1\n")  # another LOCK in its place, another run's
     assert (tmp_path / "run" / "LOCK").read_text() == "1\n"
 
 

@@ -172,7 +172,7 @@ def finish_line(tmp_path, capsys, env, earlier_seconds):
     os.makedirs(config.logdir)
     phases = dict.fromkeys(a2cer.PHASES, 0.0)
     run = types.SimpleNamespace(step=40, update=1, seconds=phases, started=time.time(), earlier_seconds=earlier_seconds)
-    summary = runs.finish(config, run, 0, collections.deque(), runs.ProgressLine(40, True), None)
+    summary = runs.finish(config, run, 0, collections.deque(), a2cer.cli.ProgressLine(40, True), None)
     return summary, capsys.readouterr().out.splitlines()[0]
 
 

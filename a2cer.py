@@ -490,8 +490,8 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as e:
         print(f"a2cer.py: error: {e}", file=sys.stderr)
         return 2
-    except (FloatingPointError, OSError) as e:  # divergence, a full disk: the last good checkpoint is named
-        print(f"a2cer.py: {e}", file=sys.stderr)
+    except (FloatingPointError, OSError, MemoryError) as e:  # divergence, a full disk, too many --nenvs for the RAM
+        print(f"a2cer.py: {e or type(e).__name__}", file=sys.stderr)  # the first two name the last good checkpoint
         return 1
     return 128 + signal.Signals[summary["signal"]].value if summary["signal"] else 0
 

@@ -381,6 +381,14 @@ def test_more_bad_input_is_one_line(run_folder, tmp_path, command, message):
     assert not (tmp_path / "sweep").exists() and sorted(os.listdir(tmp_path)) == ["folder.gif", "home"]
 
 
+def test_too_many_envs_for_the_memory_is_one_line_and_writes_nothing(tmp_path):
+    # 10^12 CartPoles need terabytes: NumPy's MemoryError at the first array, before the folder holds anything
+    out = cli("--nenvs", str(10**12), "--total-steps", "400", "--logdir", str(tmp_path / "run"))
+    assert out.returncode == 1, (out.returncode, out.stderr)
+    assert "Unable to allocate" in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+
+
 def test_a_figure_or_gif_that_cannot_be_written_leaves_no_partial_file(run_folder, tmp_path, monkeypatch):
     import matplotlib.animation
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
-import fcntl
 import glob
 import json
 import math
@@ -33,6 +32,7 @@ from collections import deque
 import numpy as np
 
 import cli
+import lock
 import nets
 import plots
 from envs import Envs, InputError, check_env_id
@@ -139,7 +139,8 @@ def earlier_parts(config_path: str) -> list[dict]:
 
 
 class RunLog:
-    """The CSV files of one run in ``logdir``, flushed as they are written; config.json at the start.
+    """The CSV files of one run in ``logdir``, flushed as they are written; config.json at the start (and a killed
+    part's temporary files removed).
 
     On resume the rows written after the checkpoint's step are dropped (the run repeats those steps),
     and new rows are appended, so the files have no duplicated or missing rows.
@@ -170,6 +171,7 @@ class RunLog:
                 write_atomic(path, order[path])
             except OSError as e:  # a full disk at the start: what is still good
                 raise write_failed(path, e, config.save) from None
+        remove_stale_temporaries(config)  # every check has passed
         self.episode_count = len(self.kept_returns)
         self.monitor = open(monitor_path, "a")
         self.progress = open(progress_path, "a")
@@ -253,60 +255,39 @@ def claim(config):
         raise InputError(f"--logdir {config.logdir} is a file, not a folder: choose another --logdir")
     try:
         os.makedirs(config.logdir, exist_ok=True)
-        lock = take_lock(lock_path)
+        fd = lock.take(lock_path)
     except OSError as e:
         raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
-    if lock is None:
-        holder = f"process {pid}" if (pid := read_pid(lock_path)) else "another process"
+    if fd is None:
+        holder = f"process {pid}" if (pid := lock.read_pid(lock_path)) else "another process"
         raise InputError(f"{config.logdir} is in use by {holder}, a run: let it finish or stop it")
     try:
         check_save(config, lock_path)
         check_outputs(config)
-        remove_stale_temporaries(config)
         yield
     finally:
-        with contextlib.suppress(OSError):  # a folder made read-only mid-run: its own error is the one shown
-            if os.path.samestat(os.fstat(lock), os.stat(lock_path)):  # still this run's file, not one made since
-                os.remove(lock_path)  # while locked: whoever locks the file next finds it gone (take_lock)
-        os.close(lock)
+        lock.release(fd, lock_path)
         for folder in made:  # deepest first: the folders this claim made, if nothing was written into them
             with contextlib.suppress(OSError):
                 os.rmdir(folder)
 
 
-def take_lock(lock_path: str) -> int | None:
-    """Lock ``lock_path`` (made if missing) and write this process's id into it. -> the open file, held for the
-    run, or None when a live process holds it. The lock is the kernel's (flock): it ends with its process, by
-    kill -9 too, and of two runs finding one stale LOCK only one gets it. A file removed by its holder as it was
-    opened is not the one in its place, which is locked instead; an ``is_locked`` probe is waited out."""
-    for attempt in range(10):
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        with contextlib.suppress(BlockingIOError, FileNotFoundError):
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            if os.path.samestat(os.fstat(fd), os.stat(lock_path)):
-                os.ftruncate(fd, 0)
-                os.write(fd, f"{os.getpid()}\n".encode())
-                return fd
-        os.close(fd)
-        time.sleep(0.01 * attempt)
-    return None
-
-
 def remove_stale_temporaries(config) -> None:
-    """Remove the temporary files (``<output>.tmp<pid>``) that a run killed while writing an output left beside
-    it, a checkpoint's as large as the checkpoint: those whose process is gone."""
+    """Remove the temporary files (``<output>.tmp<pid>``) that a part of this run killed while writing an output
+    left in its folder (a checkpoint's is as large as the checkpoint), if their process is gone. Outside the
+    folder (a --save elsewhere) nothing is removed: a file there may be someone else's."""
     for path in output_paths(config):
+        if os.path.realpath(os.path.dirname(os.path.abspath(path))) != os.path.realpath(config.logdir):
+            continue
         for tmp in glob.glob(glob.escape(path) + ".tmp*"):
             pid = tmp[len(path) + len(".tmp") :]
-            if not pid.isdigit():  # not one of ours
-                continue
-            try:
-                os.kill(int(pid), 0)  # signal 0 only asks whether the process exists
-            except ProcessLookupError:  # gone: the file is a left-over
-                with contextlib.suppress(OSError):
+            if not pid.isdigit():
+                continue  # not a name this project writes
+            with contextlib.suppress(OSError):  # PermissionError: another user's live process
+                try:
+                    os.kill(int(pid), 0)  # signal 0 only asks whether the process exists
+                except ProcessLookupError:  # gone: its file is a left-over
                     os.remove(tmp)
-            except OSError:  # PermissionError: another user's live process
-                pass
 
 
 def missing_folders(path: str) -> list[str]:
@@ -316,28 +297,6 @@ def missing_folders(path: str) -> list[str]:
         missing.append(path)
         path = os.path.dirname(path)
     return missing
-
-
-def is_locked(lock_path: str) -> bool:
-    """Whether a live run holds ``lock_path`` (a killed run's LOCK is not held): a shared lock, tried for a moment."""
-    try:
-        fd = os.open(lock_path, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # granted when no run holds it; closing the file drops it
-        return False
-    except BlockingIOError:
-        return True
-    finally:
-        os.close(fd)
-
-
-def read_pid(lock_path: str) -> int | None:
-    """The process id a run wrote into its LOCK file, or None (no file, or nothing written yet)."""
-    with contextlib.suppress(OSError, ValueError):
-        return int(open(lock_path).read().strip())
-    return None
 
 
 def check_writable(path: str, flag: str) -> None:
@@ -363,7 +322,7 @@ def check_save(config, lock_path: str) -> None:
     folder, owner = os.path.dirname(os.path.abspath(config.save)), None
     if os.path.realpath(folder) == os.path.realpath(config.logdir):
         return  # a checkpoint in the run's own folder is its own, wherever the folder has moved
-    if os.path.isfile(os.path.join(folder, "config.json")) or is_locked(os.path.join(folder, "LOCK")):
+    if os.path.isfile(os.path.join(folder, "config.json")) or lock.is_locked(os.path.join(folder, "LOCK")):
         raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
     if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
         with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it

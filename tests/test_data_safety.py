@@ -4,9 +4,11 @@ Each test here failed on the code before its fix: a resume that trained in anoth
 that deleted before it checked, tracebacks for unwritable paths, two runs in one folder, a full disk.
 """
 
+import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -17,6 +19,7 @@ from test_reliability import ROOT, assert_one_line_error, cli  # running a2cer.p
 
 import a2cer
 import evaluation
+import lock
 import nets
 import plots
 import runs
@@ -173,7 +176,7 @@ def test_a_stale_lock_of_a_killed_run_is_taken_over(run_folder):
     assert not (run_folder / "LOCK").exists()
 
 
-def test_the_temporary_files_of_a_killed_run_are_removed_when_the_folder_is_next_claimed(run_folder):
+def test_the_temporary_files_of_a_killed_run_are_removed_when_it_goes_on(run_folder, tmp_path):
     # kill -9 while a checkpoint (or config.json) was being written leaves its temporary file, as large as a checkpoint
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
@@ -181,9 +184,19 @@ def test_the_temporary_files_of_a_killed_run_are_removed_when_the_folder_is_next
     kept = [run_folder / f"model.npz.tmp{os.getppid()}", run_folder / "model.npz.tmp.old"]  # a live process's; not ours
     for path in left + kept:
         path.write_bytes(b"partial")
+    out = cli("--resume", str(run_folder), "--total-steps", "40")  # refused: below the steps done
+    assert out.returncode == 2 and all(p.exists() for p in left + kept)  # every check runs before a removal
     out = cli("--resume", str(run_folder), "--total-steps", "480", "--quiet")
     assert out.returncode == 0, out.stderr
     assert [p.exists() for p in left + kept] == [False, False, True, True]
+
+
+def test_temporary_files_beside_a_save_outside_the_run_folder_are_left(tmp_path):
+    (tmp_path / "shared").mkdir()
+    theirs = tmp_path / "shared" / "model.npz.tmp999999999"  # no such process, but maybe a user's own file
+    theirs.write_bytes(b"mine")
+    run_from(tmp_path, "run", "shared/model.npz")
+    assert theirs.read_bytes() == b"mine"
 
 
 def test_a_full_disk_names_the_last_good_checkpoint_and_resume_works_after(tmp_path, monkeypatch):
@@ -213,7 +226,7 @@ def test_the_lock_is_the_kernels_and_holds_the_pid(tmp_path):
     with runs.claim(config):
         assert (tmp_path / "run" / "LOCK").read_text().strip() == str(os.getpid())
         assert sorted(os.listdir(tmp_path / "run")) == ["LOCK"]  # no temporary file left beside it
-        assert runs.is_locked(str(tmp_path / "run" / "LOCK"))
+        assert lock.is_locked(str(tmp_path / "run" / "LOCK"))
         with pytest.raises(a2cer.InputError, match=f"is in use by process {os.getpid()}"):
             with runs.claim(config):
                 pass
@@ -238,7 +251,7 @@ def test_a_held_folder_is_refused_whatever_its_lock_file_reads(tmp_path):
         with pytest.raises(a2cer.InputError, match="is in use by"):
             with runs.claim(config):
                 pass
-        assert runs.is_locked(str(tmp_path / "run" / "LOCK"))
+        assert lock.is_locked(str(tmp_path / "run" / "LOCK"))
 
 
 def test_closing_the_terminal_checkpoints_and_says_how_to_go_on_even_quiet(tmp_path):
@@ -347,6 +360,68 @@ def test_a_log_that_cannot_be_written_names_the_last_good_checkpoint(run_folder)
     with pytest.raises(OSError, match=r"monitor.csv \(No space left on device\); the last good checkpoint is .* 400"):
         log.episodes([(21.0, 21, 0, 420)])
     log.close()
+
+
+@pytest.mark.parametrize("kind", ["symlink", "hard link", "dangling symlink"])
+def test_a_lock_that_is_a_link_is_refused_and_its_target_kept(run_folder, tmp_path, kind):
+    # The run writes its pid into its LOCK: through a link that was another file's content (here its own checkpoint).
+    target = run_folder / "model.npz" if kind != "dangling symlink" else tmp_path / "nowhere"
+    before = target.read_bytes() if target.exists() else None
+    (os.link if kind == "hard link" else os.symlink)(target, run_folder / "LOCK")
+    assert_one_line_error(cli("--resume", str(run_folder), "--total-steps", "480"), "is not a run's LOCK")
+    assert (target.read_bytes() if target.exists() else None) == before
+
+
+def test_a_stale_read_only_lock_is_taken_over(run_folder):
+    (run_folder / "LOCK").write_text("999999999\n")
+    (run_folder / "LOCK").chmod(0o444)  # as another user's file is to this one (root ignores the mode: a read-only
+    real_open = os.open  # open is then refused by hand)
+
+    def refuse_writing_the_lock(path, flags, *args):
+        if str(path).endswith("LOCK") and flags & os.O_RDWR and os.path.exists(path):
+            raise PermissionError(13, "Permission denied")
+        return real_open(path, flags, *args)
+
+    config = a2cer.cli.config_from_dict(a2cer.Config, runs.stored_settings(str(run_folder), {}), resume=True)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(lock.os, "open", refuse_writing_the_lock)
+        with runs.claim(a2cer.resolve(config)):
+            assert (run_folder / "LOCK").read_text() == f"{os.getpid()}\n"
+
+
+def test_a_run_s_lock_ends_with_it_not_with_its_forked_workers(tmp_path):
+    # Atari's env workers are forked after the claim: a worker that hangs must not keep a killed run's lock.
+    logdir = tmp_path / "run"
+    script = f"""
+import os, sys, time
+sys.path.insert(0, {ROOT!r})
+import a2cer, runs
+config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir={str(logdir)!r}))
+with runs.claim(config):
+    worker = os.fork()
+    if worker == 0:
+        time.sleep(60)
+        os._exit(0)
+    print(worker, flush=True)
+    time.sleep(60)
+"""
+    run = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    worker = int(run.stdout.readline())
+    try:
+        assert lock.is_locked(str(logdir / "LOCK"))
+        run.kill()  # kill -9: the worker lives on
+        run.wait(timeout=60)
+        os.kill(worker, 0)  # the worker is alive (it would raise ProcessLookupError if not)
+        assert not lock.is_locked(str(logdir / "LOCK"))
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(worker, signal.SIGKILL)
+
+
+def test_a_fifo_named_lock_beside_a_save_does_not_hang_the_check(tmp_path):
+    (tmp_path / "other").mkdir()
+    os.mkfifo(tmp_path / "other" / "LOCK")
+    assert not lock.is_locked(str(tmp_path / "other" / "LOCK"))
 
 
 def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):

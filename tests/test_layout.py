@@ -80,9 +80,9 @@ def test_module_sizes():
 
 def test_imports_form_no_cycle_and_lower_modules_never_import_a2cer():
     graph = {m: imports_of(os.path.join(ROOT, m + ".py")) & set(PROJECT) for m in PROJECT}
-    for lower in ("nets", "envs", "replay", "runs", "cli", "evaluation"):
+    for lower in ("nets", "envs", "replay", "runs", "lock", "cli", "evaluation"):
         assert "a2cer" not in graph[lower], lower
-    assert not graph["plots"] & {"a2cer", "nets", "envs", "replay", "runs", "cli", "evaluation"}
+    assert not graph["plots"] & {"a2cer", "nets", "envs", "replay", "runs", "lock", "cli", "evaluation"}
 
     def reaches(start: str, goal: str, seen: set) -> bool:
         return any(n == goal or (n not in seen and reaches(n, goal, seen | {n})) for n in graph[start])

@@ -433,8 +433,7 @@ def train(config: Config) -> dict:
         cleanup.callback(run.envs.close)
         if config.resume and (done := runs.check_resume(config, run.step, run.n_updates, run.update)):
             return runs.already_finished(config, done)
-        if config.overwrite:
-            runs.remove_outputs(config)
+        runs.remove_outputs(config)  # with --overwrite, the earlier run's (every check has passed)
         preset = {k: v for k, v in cli.preset_settings(config.env, config.preset).items() if getattr(config, k) == v}
         log = runs.RunLog(config, preset, resume_step=run.step if config.resume else None)
         cleanup.callback(log.close)
@@ -482,8 +481,6 @@ def main(argv: list[str] | None = None) -> int:
             config = preset_config(**args)
         if episodes is not None:
             path, env = config.load or resolve(config).save, args.get("env")
-            if gif:
-                runs.check_writable(gif, "--record")  # before the evaluation, not after it
             evaluation.report(path, episodes, gif, lambda n: load_policy(path, n, config.seed, env))
             return 0
         summary = train(config)
@@ -493,6 +490,9 @@ def main(argv: list[str] | None = None) -> int:
     except (FloatingPointError, OSError, MemoryError) as e:  # divergence, a full disk, too many --nenvs for the RAM
         print(f"a2cer.py: {e or type(e).__name__}", file=sys.stderr)  # the first two name the last good checkpoint
         return 1
+    except KeyboardInterrupt:  # Ctrl-C outside the training loop (whose handler ends a run checkpointed), or in --eval
+        print("a2cer.py: interrupted", file=sys.stderr)
+        return 130
     return 128 + signal.Signals[summary["signal"]].value if summary["signal"] else 0
 
 

@@ -11,6 +11,7 @@ import os
 import numpy as np
 
 import nets
+import runs
 from envs import Envs, InputError, atari_wrappers
 
 
@@ -19,6 +20,8 @@ def report(path: str, episodes: int, gif: str | None, load_policy) -> None:
 
     ``load_policy(nenvs)`` gives (config, envs, model) of the checkpoint at ``path``.
     """
+    if gif:
+        runs.check_writable(gif, "--record")  # before the evaluation, not after it
     returns = evaluate(*load_policy(min(episodes, 16))[1:], episodes)
     n = f"{len(returns)} episode{'s' if len(returns) > 1 else ''}"
     print(f"{path}: mean return {returns.mean():.2f} +/- {returns.std():.2f} over {n} (most likely action)")

@@ -21,38 +21,60 @@ HELD: set[int] = set()  # the open LOCK files of this process's runs
 
 def take(lock_path: str) -> int | None:
     """Lock ``lock_path`` (made if missing) and write this process's id into it. -> the open file, held for the
-    run, or None when a live process holds it. InputError when it is not a plain file (a link would make the run
-    write into the file it points to); OSError when the folder cannot be written.
+    run, or None when a live process holds it. InputError when it is not a run's LOCK (a link would make the run
+    write into the file it points to), when it is another user's and unreadable, or when its file system has no
+    locks; OSError when the folder cannot be written.
 
-    A file that its holder removed as this one opened it is not the one in its place, which is locked instead;
+    A file that its holder removed as this one looked at it is not the one in its place, which is locked instead;
     a stale LOCK this process may not write (another user's) is replaced; an ``is_locked`` probe is waited out.
     """
     for attempt in range(10):
-        if os.path.lexists(lock_path) and not is_plain_file(os.lstat(lock_path)):
-            raise InputError(f"{lock_path} is not a run's LOCK (a link, a folder?): remove it, then run again")
+        time.sleep(0.01 * attempt)
+        with contextlib.suppress(FileNotFoundError):  # none there (or just removed): made below
+            if is_not_a_lock(os.lstat(lock_path)):
+                raise InputError(f"{lock_path} is not a run's LOCK (a link, a folder?): remove it, then run again")
         try:
             fd, writable = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644), True
-        except PermissionError:  # read-only: locked to test it, and replaced if stale
-            fd, writable = os.open(lock_path, os.O_RDONLY | os.O_NOFOLLOW), False
+        except PermissionError:  # a read-only LOCK (another user's): locked to test it, and replaced if stale
+            if not os.path.lexists(lock_path):
+                raise  # no LOCK: the folder is read-only
+            try:
+                fd, writable = os.open(lock_path, os.O_RDONLY | os.O_NOFOLLOW), False
+            except FileNotFoundError:
+                continue
+            except PermissionError:
+                what = f"{lock_path} is another user's and cannot be read: if no run of theirs uses the folder"
+                raise InputError(f"{what}, remove it; else choose another --logdir") from None
         try:
-            with contextlib.suppress(BlockingIOError, FileNotFoundError):
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                if os.path.samestat(os.fstat(fd), os.stat(lock_path)) and is_plain_file(os.fstat(fd)):
-                    if writable:
-                        os.ftruncate(fd, 0)
-                        os.write(fd, f"{os.getpid()}\n".encode())
-                        HELD.add(fd)
-                        return fd
-                    os.remove(lock_path)  # stale, and the next pass makes this process's own
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if not os.path.samestat(os.fstat(fd), os.stat(lock_path)) or is_not_a_lock(os.fstat(fd)):
+                continue  # not the file now in place (the finally closes it)
+            if not writable:
+                os.remove(lock_path)  # stale, and the next pass makes this process's own
+                continue
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            HELD.add(fd)
+            return fd
+        except (BlockingIOError, FileNotFoundError):  # held by a live process (or a probe); removed meanwhile
+            continue
+        except OSError as e:  # ENOLCK, EOPNOTSUPP: no locks on this file system (nobody holds one here)
+            with contextlib.suppress(OSError):
+                if writable and os.fstat(fd).st_size == 0:
+                    os.remove(lock_path)  # the empty file this call made
+            where = f"{os.path.dirname(lock_path)} is on a file system without file locks ({e.strerror})"
+            raise InputError(f"{where}: choose a --logdir on another disk") from None
         finally:
             if fd not in HELD:
                 os.close(fd)
-        time.sleep(0.01 * attempt)
     return None
 
 
 def release(fd: int, lock_path: str) -> None:
-    """Remove the LOCK if it is still the file ``fd`` locked (not one made since in its place), then unlock it."""
+    """Remove the LOCK if it is still the file ``fd`` locked (not one made since in its place), then unlock it.
+    Nothing in a forked child, whose copy ``close_in_child`` closed (its number may be another file's now)."""
+    if fd not in HELD:
+        return
     with contextlib.suppress(OSError):  # a folder made read-only mid-run: its own error is the one shown
         if os.path.samestat(os.fstat(fd), os.stat(lock_path)):
             os.remove(lock_path)  # while locked: whoever locks the file next finds it gone (take)
@@ -60,8 +82,10 @@ def release(fd: int, lock_path: str) -> None:
     os.close(fd)
 
 
-def is_plain_file(st: os.stat_result) -> bool:
-    return stat.S_ISREG(st.st_mode) and st.st_nlink == 1
+def is_not_a_lock(st: os.stat_result) -> bool:
+    """A symbolic or hard link, a folder, a FIFO: a file whose writing would reach another (a LOCK being removed,
+    with no link left, is none of these)."""
+    return not stat.S_ISREG(st.st_mode) or st.st_nlink > 1
 
 
 def is_locked(lock_path: str) -> bool:

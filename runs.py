@@ -250,23 +250,24 @@ def claim(config):
     checkpoint's folder can be written, and that it holds no earlier run unless --resume or --overwrite.
     Raises InputError saying what to do; folders it made are removed again if the run never starts.
     """
-    made, lock_path = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK")
+    made, lock_path, fd = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK"), None
     if os.path.lexists(os.path.normpath(config.logdir)) and not os.path.isdir(config.logdir):
         raise InputError(f"--logdir {config.logdir} is a file, not a folder: choose another --logdir")
     try:
-        os.makedirs(config.logdir, exist_ok=True)
-        fd = lock.take(lock_path)
-    except OSError as e:
-        raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
-    if fd is None:
-        holder = f"process {pid}" if (pid := lock.read_pid(lock_path)) else "another process"
-        raise InputError(f"{config.logdir} is in use by {holder}, a run: let it finish or stop it")
-    try:
+        try:
+            os.makedirs(config.logdir, exist_ok=True)
+            fd = lock.take(lock_path)
+        except OSError as e:
+            raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
+        if fd is None:
+            holder = f"process {pid}" if (pid := lock.read_pid(lock_path)) else "another process"
+            raise InputError(f"{config.logdir} is in use by {holder}, a run: let it finish or stop it")
         check_save(config, lock_path)
         check_outputs(config)
         yield
     finally:
-        lock.release(fd, lock_path)
+        if fd is not None:
+            lock.release(fd, lock_path)
         for folder in made:  # deepest first: the folders this claim made, if nothing was written into them
             with contextlib.suppress(OSError):
                 os.rmdir(folder)
@@ -357,7 +358,9 @@ def already_finished(config, summary: dict) -> dict:
 
 
 def remove_outputs(config) -> None:
-    """--overwrite: remove the earlier run's outputs and what was made from them (once every check has passed)."""
+    """With --overwrite: remove the earlier run's outputs and what was made from them (once every check has passed)."""
+    if not config.overwrite:
+        return
     for p in output_paths(config) + [os.path.join(config.logdir, f) for f in DERIVED]:
         with contextlib.suppress(FileNotFoundError):
             os.remove(p)

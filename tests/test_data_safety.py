@@ -418,6 +418,71 @@ with runs.claim(config):
             os.kill(worker, signal.SIGKILL)
 
 
+def test_a_lock_being_removed_is_not_taken_for_a_link(tmp_path):
+    # A LOCK that its run removes as another looks at it has no link left: "not a run's LOCK: remove it" there
+    # would tell the user to remove the lock of the run that takes the folder next.
+    fd = os.open(tmp_path / "LOCK", os.O_RDWR | os.O_CREAT)
+    os.remove(tmp_path / "LOCK")
+    assert os.fstat(fd).st_nlink == 0 and not lock.is_not_a_lock(os.fstat(fd))
+    os.close(fd)
+    os.link(__file__, tmp_path / "hard")
+    assert lock.is_not_a_lock(os.stat(tmp_path / "hard")) and lock.is_not_a_lock(os.stat(tmp_path))
+
+
+@pytest.mark.parametrize(
+    "refused, message",
+    [
+        ("create", "cannot write the run folder .*: Permission denied"),  # a read-only folder
+        ("read", "LOCK is another user's and cannot be read: if no run of theirs uses the folder, remove it"),
+        ("flock", "is on a file system without file locks \\(No locks available\\): choose a --logdir"),
+    ],
+)
+def test_a_lock_that_cannot_be_made_read_or_locked_says_why_and_leaves_nothing(tmp_path, refused, message):
+    real_open, real_flock = os.open, lock.fcntl.flock
+    logdir = tmp_path / "a" / "b"
+    if refused == "read":
+        logdir.mkdir(parents=True)
+        (logdir / "LOCK").write_text("1234\n")
+
+    def open_refused(path, flags, *args):  # as to a user who is not root
+        if str(path).endswith("LOCK") and (refused == "read" or flags & os.O_CREAT and not os.path.exists(path)):
+            raise PermissionError(13, "Permission denied")
+        return real_open(path, flags, *args)
+
+    def no_locks(fd, operation):
+        raise OSError(37, "No locks available")  # ENOLCK: a network file system without them
+
+    config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(logdir)))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(lock.os, "open", open_refused if refused != "flock" else real_open)
+        patch.setattr(lock.fcntl, "flock", no_locks if refused == "flock" else real_flock)
+        with pytest.raises(a2cer.InputError, match=message):
+            with runs.claim(config):
+                pass
+    assert os.listdir(tmp_path) == ([] if refused != "read" else ["a"])  # the folders it made are gone again
+
+
+def test_a_forked_child_releasing_the_lock_leaves_it_and_the_childs_files_alone(tmp_path):
+    # The lock's copy in a forked child is closed at the fork; its number may be another file's by the time the
+    # child returns through the claim's cleanup (a worker that does not end with os._exit).
+    path = str(tmp_path / "LOCK")
+    fd = lock.take(path)
+    child = os.fork()
+    if child == 0:
+        code = 1
+        try:
+            other = os.open(os.devnull, os.O_RDONLY)
+            lock.release(fd, path)
+            os.fstat(other)
+            code = 0 if os.path.exists(path) else 2
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(child, 0)
+    assert os.waitstatus_to_exitcode(status) == 0 and lock.is_locked(path)
+    lock.release(fd, path)
+    assert not os.path.exists(path)
+
+
 def test_a_fifo_named_lock_beside_a_save_does_not_hang_the_check(tmp_path):
     (tmp_path / "other").mkdir()
     os.mkfifo(tmp_path / "other" / "LOCK")
@@ -462,6 +527,21 @@ def test_too_many_envs_for_the_memory_is_one_line_and_writes_nothing(tmp_path):
     assert out.returncode == 1, (out.returncode, out.stderr)
     assert "Unable to allocate" in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+
+
+def test_ctrl_c_before_training_starts_is_one_line(tmp_path, monkeypatch, capsys):
+    # The stop handlers are set when the loop starts; a Ctrl-C before (Atari's workers starting, a large checkpoint
+    # loading) is a KeyboardInterrupt, which the claim's cleanup undoes: one line, the exit code of a Ctrl-C.
+    def interrupted(config):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(a2cer, "start_run", interrupted)
+    try:
+        code = a2cer.main(["--logdir", str(tmp_path / "run"), "--total-steps", "400", "--quiet"])
+    except KeyboardInterrupt:
+        code = None
+    assert code == 130 and capsys.readouterr().err == "a2cer.py: interrupted\n"
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_figure_or_gif_that_cannot_be_written_leaves_no_partial_file(run_folder, tmp_path, monkeypatch):

@@ -122,10 +122,7 @@ def store(run_dir: str, files: dict[str, bytes]) -> None:
     """Write a run's files into ``run_dir``, each atomically, ``summary.json`` last (it marks a finished run)."""
     os.makedirs(run_dir, exist_ok=True)
     for name in sorted(files, key=lambda n: n == "summary.json"):
-        tmp = os.path.join(run_dir, f".{name}.tmp")
-        with open(tmp, "wb") as f:
-            f.write(files[name])
-        os.replace(tmp, os.path.join(run_dir, name))
+        runs.write_atomic(os.path.join(run_dir, name), files[name])
 
 
 def with_real_paths(files: dict[str, bytes], run_dir: str) -> dict[str, bytes]:

@@ -537,3 +537,10 @@ def test_a_stopped_local_sweep_starts_no_queued_run(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         list(sweep.run_local(jobs, workers=1))
     assert len(started) == 1
+
+
+def test_a_sweep_file_that_cannot_be_stored_leaves_no_temporary_file(tmp_path):
+    (tmp_path / "run" / "summary.json").mkdir(parents=True)  # a folder in the way: the rename fails
+    with pytest.raises(OSError):
+        sweep.store(str(tmp_path / "run"), {"config.json": b"{}", "summary.json": b"{}"})
+    assert sorted(os.listdir(tmp_path / "run")) == ["config.json", "summary.json"]  # no .tmp left beside them

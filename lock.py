@@ -46,7 +46,8 @@ def take(lock_path: str) -> int | None:
                 what = f"{lock_path} is another user's and cannot be read: if no run of theirs uses the folder"
                 raise InputError(f"{what}, remove it; else choose another --logdir") from None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            if not flock_now(fd, lock_path, writable):
+                continue  # held by a live process (or a probe)
             if not os.path.samestat(os.fstat(fd), os.stat(lock_path)) or is_not_a_lock(os.fstat(fd)):
                 continue  # not the file now in place (the finally closes it)
             if not writable:
@@ -56,18 +57,28 @@ def take(lock_path: str) -> int | None:
             os.write(fd, f"{os.getpid()}\n".encode())
             HELD.add(fd)
             return fd
-        except (BlockingIOError, FileNotFoundError):  # held by a live process (or a probe); removed meanwhile
+        except FileNotFoundError:  # removed meanwhile
             continue
-        except OSError as e:  # ENOLCK, EOPNOTSUPP: no locks on this file system (nobody holds one here)
-            with contextlib.suppress(OSError):
-                if writable and os.fstat(fd).st_size == 0:
-                    os.remove(lock_path)  # the empty file this call made
-            where = f"{os.path.dirname(lock_path)} is on a file system without file locks ({e.strerror})"
-            raise InputError(f"{where}: choose a --logdir on another disk") from None
         finally:
             if fd not in HELD:
                 os.close(fd)
     return None
+
+
+def flock_now(fd: int, lock_path: str, made_here: bool) -> bool:
+    """Lock the open file ``fd`` without waiting: True when granted, False when a live process holds it.
+    InputError when the file system has no locks (an empty LOCK that this call may have made is removed)."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+    except OSError as e:  # ENOLCK, EOPNOTSUPP: nobody holds a lock on this file system
+        with contextlib.suppress(OSError):
+            if made_here and os.fstat(fd).st_size == 0:
+                os.remove(lock_path)
+        where = f"{os.path.dirname(lock_path)} is on a file system without file locks ({e.strerror})"
+        raise InputError(f"{where}: choose a --logdir on another disk") from None
 
 
 def release(fd: int, lock_path: str) -> None:

@@ -462,6 +462,30 @@ def test_a_lock_that_cannot_be_made_read_or_locked_says_why_and_leaves_nothing(t
     assert os.listdir(tmp_path) == ([] if refused != "read" else ["a"])  # the folders it made are gone again
 
 
+def test_a_stale_read_only_lock_that_may_not_be_removed_says_so(tmp_path, monkeypatch):
+    # Another user's stale LOCK in a sticky folder (/tmp): replacing it is not permitted, and that is the message
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "LOCK").write_text("999999999\n")
+    real_open, real_remove = os.open, os.remove
+
+    def read_only(path, flags, *args):
+        if str(path).endswith("LOCK") and flags & os.O_RDWR:
+            raise PermissionError(13, "Permission denied")
+        return real_open(path, flags, *args)
+
+    def sticky(path, *args, **kwargs):
+        if str(path).endswith("LOCK"):
+            raise PermissionError(1, "Operation not permitted")
+        return real_remove(path, *args, **kwargs)
+
+    monkeypatch.setattr(lock.os, "open", read_only)
+    monkeypatch.setattr(lock.os, "remove", sticky)
+    config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
+    with pytest.raises(a2cer.InputError, match="cannot write the run folder .*: Operation not permitted"):
+        with runs.claim(config):
+            pass
+
+
 def test_a_forked_child_releasing_the_lock_leaves_it_and_the_childs_files_alone(tmp_path):
     # The lock's copy in a forked child is closed at the fork; its number may be another file's by the time the
     # child returns through the claim's cleanup (a worker that does not end with os._exit).

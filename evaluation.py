@@ -11,6 +11,7 @@ import os
 import numpy as np
 
 import nets
+import plots
 import runs
 from envs import Envs, InputError, atari_wrappers
 
@@ -106,16 +107,12 @@ def record_gif(
     ax = fig.add_axes((0, 0, 1, 1))
     ax.axis("off")
     image = ax.imshow(frames[0])
-    tmp = f"{gif}.tmp{os.getpid()}.gif"
     writer = PillowWriter(fps=max(1, fps // every))
     try:
-        with writer.saving(fig, tmp, dpi=100):
+        with plots.via_temporary(gif) as tmp, writer.saving(fig, tmp, dpi=100):  # the GIF closed, then renamed
             for frame in frames:
                 image.set_data(frame)
                 writer.grab_frame()
-        os.replace(tmp, gif)
-    finally:  # a full disk: no partial file left beside the GIF
+    finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return len(frames)

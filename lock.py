@@ -65,9 +65,10 @@ def take(lock_path: str) -> int | None:
     return None
 
 
-def flock_now(fd: int, lock_path: str, made_here: bool) -> bool:
+def flock_now(fd: int, lock_path: str, writable: bool) -> bool:
     """Lock the open file ``fd`` without waiting: True when granted, False when a live process holds it.
-    InputError when the file system has no locks (an empty LOCK that this call may have made is removed)."""
+    InputError when the file system has no locks (an empty LOCK opened for writing, maybe made by ``take``, is
+    removed: nobody holds a lock there)."""
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         return True
@@ -75,7 +76,7 @@ def flock_now(fd: int, lock_path: str, made_here: bool) -> bool:
         return False
     except OSError as e:  # ENOLCK, EOPNOTSUPP: nobody holds a lock on this file system
         with contextlib.suppress(OSError):
-            if made_here and os.fstat(fd).st_size == 0:
+            if writable and os.fstat(fd).st_size == 0:
                 os.remove(lock_path)
         where = f"{os.path.dirname(lock_path)} is on a file system without file locks ({e.strerror})"
         raise InputError(f"{where}: choose a --logdir on another disk") from None

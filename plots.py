@@ -19,6 +19,7 @@ run's length, so seeds resumed to different lengths stay one curve). Only ``moni
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -259,18 +260,28 @@ def legend_inches(panels: list[dict[str, list[str]]]) -> float:
     return LEGEND_FRAME_INCHES + LEGEND_INCHES_PER_CURVE * max(len(groups) for groups in panels)
 
 
-def save_figure(fig, out: str) -> None:
-    """Write ``fig`` to ``out`` (format from the extension) via a temporary file and a rename."""
-    import matplotlib.pyplot as plt
-
-    tmp = f"{out}.tmp{os.getpid()}{os.path.splitext(out)[1]}"
+@contextlib.contextmanager
+def via_temporary(path: str):
+    """A temporary name beside ``path``, with its extension (which picks the image format), to write to; renamed
+    over ``path`` when the block ends without an error, removed otherwise (a full disk leaves no partial file)."""
+    tmp = f"{path}.tmp{os.getpid()}{os.path.splitext(path)[1]}"
     try:
-        fig.savefig(tmp)
-        os.replace(tmp, out)
-    finally:  # a full disk: no partial file left beside the figure
-        plt.close(fig)
+        yield tmp
+        os.replace(tmp, path)
+    finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def save_figure(fig, out: str) -> None:
+    """Write ``fig`` to ``out`` (format from the extension) via a temporary file and a rename; closes it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with via_temporary(out) as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
 
 
 def pyplot():

@@ -374,8 +374,9 @@ def test_a_lock_that_is_a_link_is_refused_and_its_target_kept(run_folder, tmp_pa
 
 def test_a_stale_read_only_lock_is_taken_over(run_folder):
     (run_folder / "LOCK").write_text("999999999\n")
-    (run_folder / "LOCK").chmod(0o444)  # as another user's file is to this one (root ignores the mode: a read-only
-    real_open = os.open  # open is then refused by hand)
+    # Read-only, as another user's file is to this one; root ignores the mode, so opening it to write is refused by hand
+    (run_folder / "LOCK").chmod(0o444)
+    real_open = os.open
 
     def refuse_writing_the_lock(path, flags, *args):
         if str(path).endswith("LOCK") and flags & os.O_RDWR and os.path.exists(path):

@@ -18,8 +18,6 @@ Example:
 
 from __future__ import annotations
 
-import os
-import zipfile
 from dataclasses import dataclass
 from typing import Literal
 
@@ -544,57 +542,3 @@ class RMSProp:
                 p -= self.lr * g / np.sqrt(v + self.eps)
             else:
                 p -= self.lr * g / (np.sqrt(v) + self.eps)
-
-
-# ----------------------------------------------------------------------------------------------
-# Checkpoints: one .npz with the parameters ("param/<key>"), the optimizer state ("rmsprop/<key>")
-# and any extra arrays the caller passes (normalisation statistics, config), written atomically.
-
-
-def save_checkpoint(path: str, model: ActorCritic, opt: RMSProp, extra: dict[str, np.ndarray] | None = None) -> None:
-    """Write ``model`` and ``opt`` (and ``extra`` arrays) to ``path`` atomically: temp file, then rename.
-
-    Raises FloatingPointError, writing nothing, when a parameter is not finite.
-    """
-    for k, v in model.params.items():
-        if not np.isfinite(v).all():
-            raise FloatingPointError(f"parameter {k} is not finite: checkpoint not written")
-    arrays = {f"param/{k}": v for k, v in model.params.items()}
-    arrays.update({f"rmsprop/{k}": v for k, v in opt.state.items()})
-    arrays.update(extra or {})
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:  # a full disk, an interrupt: no half-written file is left, the old one stays
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def load_checkpoint(path: str, model: ActorCritic, opt: RMSProp | None = None) -> dict[str, np.ndarray]:
-    """Load parameters (and optimizer state) from ``path`` in place; returns the other arrays.
-
-    Raises ValueError naming the key when a stored array is missing or has another shape, and
-    ValueError when the file is not a readable checkpoint.
-    """
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from e
-    targets = [("param", model.params)] + ([("rmsprop", opt.state)] if opt is not None else [])
-    for prefix, dest in targets:
-        for k, v in dest.items():
-            stored = arrays.get(f"{prefix}/{k}")
-            if stored is None:
-                raise ValueError(f"{path} has no {prefix}/{k}: it was saved from another network")
-            if stored.shape != v.shape:
-                needs = f"{prefix}/{k} has shape {stored.shape} but this network needs {v.shape}"
-                raise ValueError(f"{path}: {needs} (another env, --hidden or --arch?)")
-        for k, v in dest.items():
-            v[...] = arrays[f"{prefix}/{k}"]
-    return {k: v for k, v in arrays.items() if not k.startswith(("param/", "rmsprop/"))}

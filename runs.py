@@ -20,6 +20,7 @@ import contextlib
 import ctypes
 import dataclasses
 import glob
+import io
 import json
 import math
 import os
@@ -416,7 +417,47 @@ def stored_settings(logdir: str, overrides: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# Checkpoints: nets.save_checkpoint's parameters and optimizer state, plus what a resumed run needs.
+# Checkpoints: one .npz with the parameters ("param/<key>"), the optimizer state ("rmsprop/<key>") and what a
+# resumed run needs (env statistics, replay buffer, RNG, counters, config), written atomically.
+
+
+def write_checkpoint(path: str, model: nets.ActorCritic, opt: nets.RMSProp, extra: dict | None = None) -> None:
+    """Write ``model`` and ``opt`` (and ``extra`` arrays) to ``path`` atomically (``write_atomic``).
+
+    Raises FloatingPointError, writing nothing, when a parameter is not finite.
+    """
+    for k, v in model.params.items():
+        if not np.isfinite(v).all():
+            raise FloatingPointError(f"parameter {k} is not finite: checkpoint not written")
+    arrays = {f"param/{k}": v for k, v in model.params.items()}
+    arrays.update({f"rmsprop/{k}": v for k, v in opt.state.items()})
+    np.savez(npz := io.BytesIO(), **arrays, **(extra or {}))
+    write_atomic(path, npz.getvalue())
+
+
+def read_checkpoint(path: str, model: nets.ActorCritic, opt: nets.RMSProp | None = None) -> dict[str, np.ndarray]:
+    """Load parameters (and optimizer state) from ``path`` in place; returns the other arrays.
+
+    Raises ValueError naming the key when a stored array is missing or has another shape, and
+    ValueError when the file is not a readable checkpoint.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from e
+    targets = [("param", model.params)] + ([("rmsprop", opt.state)] if opt is not None else [])
+    for prefix, dest in targets:
+        for k, v in dest.items():
+            stored = arrays.get(f"{prefix}/{k}")
+            if stored is None:
+                raise ValueError(f"{path} has no {prefix}/{k}: it was saved from another network")
+            if stored.shape != v.shape:
+                needs = f"{prefix}/{k} has shape {stored.shape} but this network needs {v.shape}"
+                raise ValueError(f"{path}: {needs} (another env, --hidden or --arch?)")
+        for k, v in dest.items():
+            v[...] = arrays[f"{prefix}/{k}"]
+    return {k: v for k, v in arrays.items() if not k.startswith(("param/", "rmsprop/"))}
 
 
 def save_checkpoint(run) -> None:
@@ -432,7 +473,7 @@ def save_checkpoint(run) -> None:
         "seconds": np.array(total_seconds(run)),  # a resume adds its own to them
     }
     try:
-        nets.save_checkpoint(run.config.save, run.model, run.opt, extra)
+        write_checkpoint(run.config.save, run.model, run.opt, extra)
     except OSError as e:  # a full disk: say what could not be written and what is still good
         raise write_failed(run.config.save, e, run.config.save) from None
 
@@ -495,7 +536,7 @@ def load_checkpoint(
         if outside and shared:  # a copy of the folder that wrote it, sharing a checkpoint outside both
             raise InputError(f"cannot resume {config.logdir}: {path} is the checkpoint of {owner}: resume that run")
     try:
-        extra = nets.load_checkpoint(path, model, opt)
+        extra = read_checkpoint(path, model, opt)
     except ValueError as e:
         raise InputError(str(e)) from None
     envs.load_state_dict(extra)

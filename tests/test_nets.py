@@ -1,4 +1,4 @@
-"""nets.py: every backward pass against centered finite differences (float64), RMSProp, clipping, I/O."""
+"""nets.py: every backward pass against finite differences (float64), RMSProp, clipping; runs.py's checkpoints."""
 
 import pathlib
 import re
@@ -8,6 +8,7 @@ import pytest
 from fdcheck import assert_close, numeric_grad
 
 import nets
+import runs  # the checkpoint of a network and its optimizer
 
 LAYER_TOL = 1e-7
 LOSS_TOL = 1e-6
@@ -428,10 +429,10 @@ def trained_pair(rng):
 def test_save_load_round_trip(tmp_path):
     model, opt = trained_pair(np.random.default_rng(0))
     path = str(tmp_path / "model.npz")
-    nets.save_checkpoint(path, model, opt, {"obs_rms/mean": np.arange(3.0)})
+    runs.write_checkpoint(path, model, opt, {"obs_rms/mean": np.arange(3.0)})
     fresh = nets.ActorCritic(3, "continuous", 2, np.random.default_rng(1), arch="shared")
     fresh_opt = nets.RMSProp(fresh.params)
-    extra = nets.load_checkpoint(path, fresh, fresh_opt)
+    extra = runs.read_checkpoint(path, fresh, fresh_opt)
     for k in model.params:
         np.testing.assert_array_equal(fresh.params[k], model.params[k])
         np.testing.assert_array_equal(fresh_opt.state[k], opt.state[k])
@@ -442,22 +443,22 @@ def test_save_load_round_trip(tmp_path):
 def test_load_into_another_shape_is_a_clear_error(tmp_path):
     model, opt = trained_pair(np.random.default_rng(0))
     path = str(tmp_path / "model.npz")
-    nets.save_checkpoint(path, model, opt)
+    runs.write_checkpoint(path, model, opt)
     other = nets.ActorCritic(3, "continuous", 2, np.random.default_rng(0), hidden=(32, 32), arch="shared")
     with pytest.raises(ValueError, match=r"pi_head\.W has shape \(64, 2\) but this network needs \(32, 2\)"):
-        nets.load_checkpoint(path, other)
+        runs.read_checkpoint(path, other)
     separate = nets.ActorCritic(3, "continuous", 2, np.random.default_rng(0), arch="separate")
     with pytest.raises(ValueError, match="saved from another network"):
-        nets.load_checkpoint(path, separate)
+        runs.read_checkpoint(path, separate)
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     model, opt = trained_pair(np.random.default_rng(0))
     path = tmp_path / "model.npz"
-    nets.save_checkpoint(str(path), model, opt)
+    runs.write_checkpoint(str(path), model, opt)
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(ValueError, match="not a readable checkpoint"):
-        nets.load_checkpoint(str(path), model)
+        runs.read_checkpoint(str(path), model)
 
 
 def test_nothing_imports_an_autograd_framework():

@@ -299,7 +299,7 @@ def test_divergence_stops_cleanly_and_keeps_the_last_good_checkpoint(tmp_path):
     assert "Traceback" not in out.stderr
     diverged_at = int(out.stderr.split("at update ")[1].split()[0])
     model = nets.ActorCritic(4, "discrete", 2, np.random.default_rng(0), dtype=np.float32)
-    nets.load_checkpoint(str(logdir / "model.npz"), model)
+    runs.read_checkpoint(str(logdir / "model.npz"), model)
     assert all(np.isfinite(p).all() for p in model.params.values())
     with np.load(logdir / "model.npz") as data:
         assert data["counters"][1] < diverged_at
@@ -311,7 +311,7 @@ def test_nothing_non_finite_is_saved(tmp_path):
     model = nets.ActorCritic(2, "discrete", 2, np.random.default_rng(0))
     model.params["v_head.W"][0, 0] = np.nan
     with pytest.raises(FloatingPointError, match="v_head.W is not finite"):
-        nets.save_checkpoint(str(tmp_path / "m.npz"), model, nets.RMSProp(model.params))
+        runs.write_checkpoint(str(tmp_path / "m.npz"), model, nets.RMSProp(model.params))
     assert list(tmp_path.iterdir()) == []
 
 

@@ -111,11 +111,9 @@ class Config:
     norm_reward: bool = False
     """Scale rewards by the running std of the discounted return."""
     fire_reset: bool = False
-    """Atari: press FIRE after a reset and after every lost life (OpenAI baselines' FireResetEnv);
-    Breakout's ball waits for it. On in the Breakout and BeamRider presets; Pong serves by itself."""
+    """Atari: press FIRE after a reset and each lost life (baselines' FireResetEnv): Breakout's, BeamRider's presets."""
     workers: bool | None = None
-    """Step the envs in worker processes, one per env, beside the learner (Gymnasium's AsyncVectorEnv);
-    default: on for Atari, whose emulator is slow enough to pay for it (bench.py), off otherwise."""
+    """Step the envs in worker processes, one per env (AsyncVectorEnv): default on for Atari (bench.py), else off."""
     logdir: str = ""
     """Output directory (default: runs/<env>__b<buffer>_s<sample>[_p][_<correction>]__seed<seed>)."""
     save: str = ""
@@ -215,20 +213,20 @@ def vtrace(
 def collect(
     envs: Envs, model: nets.ActorCritic, rng: np.random.Generator, obs: np.ndarray, seg: Trajectories,
     step_count: int, config: Config,
-) -> tuple[np.ndarray, list[tuple[float, int, int, int]]]:  # fmt: skip
+) -> tuple[np.ndarray, list[tuple[float, int, int, int]], list[tuple]]:  # fmt: skip
     """Every thread acts for t_max steps ("Perform a_t according to policy pi(a_t|s_t; theta')").
 
     Fills ``seg`` (M = 1) in place, including the returns (with ``config.gamma`` and ``gae_lambda``);
-    ``step_count`` is the env steps before it.
-    -> (next observations, finished episodes as (return, length, thread, total env steps at its end)).
+    ``step_count`` is the env steps before it. -> (next observations, finished episodes as (return, length,
+    thread, total env steps at its end), the shared trunk's forward passes for ``ActorCritic.join_passes``).
     """
-    nsteps = seg.rewards.shape[2]
-    episodes = []
-    shared = model.arch == "shared"
+    nsteps, shared = seg.rewards.shape[2], model.arch == "shared"
+    episodes, passes = [], []
     values = np.zeros((envs.num_envs, nsteps + 1)) if shared else None  # (N, T + 1): V(s_0) ... V(s_T)
     for t in range(nsteps):
         if shared:  # one pass of the shared trunk gives both heads (the Atari CNN: no second pass over the T steps)
-            head, values[:, t] = model.forward(envs.normalize_obs(obs))
+            passes.append((*model.forward(envs.normalize_obs(obs)), model.caches()))  # A2C learns on it (learn)
+            head, values[:, t] = passes[-1][:2]
         else:  # the policy trunk alone; the value trunk runs once below, batched over all steps (faster)
             head = model.policy(envs.normalize_obs(obs))
         dist = model.dist(head)
@@ -249,7 +247,7 @@ def collect(
     seg.returns[:, 0] = nstep_returns(
         seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], config.gamma, config.gae_lambda
     )
-    return obs, episodes
+    return obs, episodes, passes
 
 
 def minibatch(seg: Trajectories, replay: ReplayBuffer | None, rng: np.random.Generator, config: Config) -> Trajectories:
@@ -280,13 +278,16 @@ def learning_rate(config: Config, update: int, n_updates: int) -> float:
     return config.lr * (1.0 - (update - 1 - start) / (n_updates - start))
 
 
-def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Trajectories, config: Config) -> dict:
+def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Trajectories, config: Config,
+          passes: list | tuple = ()) -> dict:  # fmt: skip
     """The gradients of Algorithm 1 over the whole minibatch and one RMSProp step with clipping.
 
     Targets: the stored returns (``--correction none``, as the paper); V-trace targets and importance weights
     from the current network (``vtrace``); or the returns of ``nstep_returns`` recomputed from the stored
     rewards with the current critic, no weights (``recompute``: a stale bootstrap
-    refreshed, the behaviour policy's actions kept). Autoreset steps are left out.
+    refreshed, the behaviour policy's actions kept). Autoreset steps are left out. A batch of the latest trajectory
+    alone (A2C) takes collect's ``passes`` for the loss's forward pass (the same parameters, the same states),
+    unless an autoreset row is left out: that batch has another size, whose products round otherwise.
     """
     obs = envs.normalize_obs(batch.obs)  # (N, M, T + 1, *obs_shape)
     returns, advantages, weights = batch.returns, None, None
@@ -305,8 +306,9 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
         done = (batch.terminated, batch.truncated)
         returns = nstep_returns(batch.rewards, values, *done, config.gamma, config.gae_lambda)
     valid = batch.valid
+    reused = model.join_passes(passes) if passes and valid.shape[1] == 1 and valid.all() else None  # (B, A), (B,)
     info = nets.a2c_loss(
-        model, obs[:, :, :-1][valid], batch.actions[valid], returns[valid],  # (B, ...): B valid steps
+        model, obs[:, :, :-1][valid], batch.actions[valid], returns[valid], outputs=reused,  # (B, ...): B valid steps
         advantages=None if advantages is None else advantages[valid],
         weights=None if weights is None else weights[valid], vf_coef=config.vf_coef, ent_coef=config.ent_coef,
     )  # fmt: skip
@@ -402,20 +404,18 @@ def update_once(run: Run) -> tuple[list[tuple[float, int, int, int]], dict]:
     # Algorithm 1: "Reset gradient" / "Synchronize thread-specific parameters" - the threads share one
     # network, and learn() computes the gradients afresh, so there is nothing to reset or copy.
     t0, env_before = time.perf_counter(), run.envs.step_seconds
-    run.obs, episodes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)
+    run.obs, episodes, passes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)
     run.step += config.nenvs * config.nsteps
     t1 = time.perf_counter()
     batch = minibatch(run.seg, run.replay, run.rng, config)
     t2 = time.perf_counter()
     run.opt.lr = learning_rate(config, run.update, run.n_updates)
-    stats = learn(run.model, run.opt, run.envs, batch, config)  # "Replay the mini-batch and update the network"
+    stats = learn(run.model, run.opt, run.envs, batch, config, passes)  # "Replay the mini-batch and update the network"
     run.envs.update_obs_stats(run.seg.obs[:, 0, :-1])  # (N, T, *obs_shape); after learn: it normalised as acting did
     t3 = time.perf_counter()
     env_seconds = run.envs.step_seconds - env_before
-    clock["acting"] += t1 - t0 - env_seconds
-    clock["env stepping"] += env_seconds
-    clock["replay sampling"] += t2 - t1
-    clock["learning"] += t3 - t2
+    for phase, seconds in zip(PHASES, (t1 - t0 - env_seconds, env_seconds, t2 - t1, t3 - t2), strict=True):
+        clock[phase] += seconds
     return episodes, stats
 
 

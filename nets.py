@@ -124,10 +124,10 @@ class Conv2d:
     def forward(self, x: np.ndarray) -> np.ndarray:
         k, s = self.k, self.stride
         windows = sliding_window_view(x, (k, k), axis=(1, 2))[:, ::s, ::s]  # (B, H', W', C, k, k), a view
-        self.x_shape, self.out_hw = x.shape, windows.shape[1:3]
+        self.x_shape = x.shape[1:]  # (H, W, C): no batch (ActorCritic.join_passes)
         self.cols = windows.transpose(0, 1, 2, 4, 5, 3).reshape(-1, k * k * x.shape[3])  # (B H' W', k k C) copy
         out = self.cols @ self.params["W"].reshape(self.cols.shape[1], -1) + self.params["b"]  # (B H' W', F)
-        return out.reshape(x.shape[0], *self.out_hw, -1)
+        return out.reshape(*windows.shape[:3], -1)
 
     def backward(self, dout: np.ndarray) -> np.ndarray | None:
         k, s = self.k, self.stride
@@ -136,10 +136,9 @@ class Conv2d:
         np.sum(d_out, axis=0, out=self.grads["b"])
         if not self.input_grad:
             return None
-        b, _, _, c = self.x_shape
-        h_out, w_out = self.out_hw
+        (b, h_out, w_out, _), c = dout.shape, self.x_shape[2]
         d_cols = (d_out @ self.params["W"].reshape(self.cols.shape[1], -1).T).reshape(b, h_out, w_out, k, k, c)
-        dx, block = np.zeros(self.x_shape, dtype=dout.dtype), 16  # col2im, 16 observations at a time (docstring)
+        dx, block = np.zeros((b, *self.x_shape), dtype=dout.dtype), 16  # col2im, 16 observations at a time (docstring)
         for first in range(0, b, block):
             dx_b, d_b = dx[first : first + block], d_cols[first : first + block]  # views
             for i in range(k):  # window offset (i, j) of output (h, w) is input (h s + i, w s + j)
@@ -155,11 +154,11 @@ class Flatten:
     grads: dict = {}
 
     def forward(self, x: np.ndarray) -> np.ndarray:
-        self.shape = x.shape
+        self.shape = x.shape[1:]
         return x.reshape(x.shape[0], -1)
 
     def backward(self, dout: np.ndarray) -> np.ndarray:
-        return dout.reshape(self.shape)
+        return dout.reshape(-1, *self.shape)
 
 
 class Sequential:
@@ -358,6 +357,8 @@ class ActorCritic:
         self.v_trunk = self.pi_trunk if arch == "shared" else make_trunk()
         self.pi_head = Linear(feat, action_dim, 0.01, rng, dtype)
         self.v_head = Linear(feat, 1, 1.0, rng, dtype)
+        trunk_layers = self.pi_trunk.layers + ([] if arch == "shared" else self.v_trunk.layers)
+        self.layers = [*trunk_layers, self.pi_head, self.v_head]  # every layer, each once
 
         layers = {"pi_head": self.pi_head, "v_head": self.v_head}
         trunks = {"trunk": self.pi_trunk} if arch == "shared" else {"pi_trunk": self.pi_trunk, "v_trunk": self.v_trunk}
@@ -410,6 +411,28 @@ class ActorCritic:
         """V(s) alone, for bootstrapping: obs (B, *obs_shape) -> (B,). Overwrites the forward cache."""
         return self.v_head.forward(self.v_trunk.forward(self.input(obs)))[:, 0]
 
+    def caches(self) -> list[dict[str, np.ndarray]]:
+        """What the last forward pass keeps for backward: each layer's arrays, batch (or batch x positions) first.
+        A layer's other attributes do not depend on the batch."""
+        return [{k: v for k, v in vars(layer).items() if isinstance(v, np.ndarray)} for layer in self.layers]
+
+    def join_passes(self, passes: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
+        """T forward passes over the same N threads as one over their N T rows, thread by thread and step by step
+        ((N, T) order, the learning batch's): sets the caches, -> (head (N T, A), values (N T,)).
+
+        passes: (head (N, A), values (N,), ``caches()``) of each step. The same as ``forward`` over those rows
+        (bit for bit where the matrix products round a row alike at batch N and N T), without running it.
+        """
+        n = len(passes[0][1])
+
+        def join(arrays: list[np.ndarray]) -> np.ndarray:  # T x (N ..., ...) -> (N T ..., ...)
+            return np.stack([a.reshape(n, -1) for a in arrays], axis=1).reshape(-1, *arrays[0].shape[1:])
+
+        for layer, *caches in zip(self.layers, *(step[2] for step in passes), strict=True):
+            for name in caches[0]:
+                setattr(layer, name, join([cache[name] for cache in caches]))
+        return join([step[0] for step in passes]), join([step[1] for step in passes])
+
     def dist(self, head: np.ndarray) -> Categorical | DiagGaussian:
         """The action distribution for a policy-head output (B, action_dim)."""
         if self.action_kind == "discrete":
@@ -444,6 +467,7 @@ class LossInfo:
 def a2c_loss(
     model: ActorCritic, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, advantages: np.ndarray | None = None,
     weights: np.ndarray | None = None, vf_coef: float = 0.5, ent_coef: float = 0.01,
+    outputs: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> LossInfo:  # fmt: skip
     """Algorithm 1's loss over a batch of B samples; fills ``model.grads`` with its gradient.
 
@@ -455,7 +479,8 @@ def a2c_loss(
     constant: when ``advantages`` is None it is ``R - V(s)`` from this forward pass, with no gradient
     through it. ``weights`` (B,) default to 1 (on-policy); V-trace passes truncated importance weights.
 
-    obs: (B, *obs_shape), actions: (B,) or (B, D), returns / advantages / weights: (B,).
+    obs: (B, *obs_shape), actions: (B,) or (B, D), returns / advantages / weights: (B,). ``outputs``: the (head,
+    values) of a forward pass over obs already made, its caches in place (``ActorCritic.join_passes``).
     """
     cast = model.dtype.type
     returns = returns.astype(cast, copy=False)  # compute in the model's dtype (float32 is faster)
@@ -463,7 +488,7 @@ def a2c_loss(
     weights = None if weights is None else weights.astype(cast, copy=False)
     if model.action_kind == "continuous":
         actions = actions.astype(cast, copy=False)
-    head, values = model.forward(obs)
+    head, values = model.forward(obs) if outputs is None else outputs
     dist = model.dist(head)
     if advantages is None:
         advantages = returns - values

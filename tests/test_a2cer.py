@@ -844,6 +844,40 @@ def test_vtrace_in_learn_weights_by_the_current_over_the_behaviour_policy(monkey
     envs.close()
 
 
+def test_a2c_learns_on_its_acting_passes_as_on_a_second_pass(monkeypatch):
+    """A shared trunk's A2C update takes collect's forward passes for the loss's (no second pass over the batch)
+    and steps the parameters as a second pass would; a batch with an autoreset row (another batch size) or a
+    replayed trajectory (other parameters) runs its own. Bugs caught: the passes ignored (the speed lost), reused
+    for a batch they are not, or reused with the caches of collect's V(s_T) pass."""
+    config = a2cer.preset_config("CartPole-v1", nenvs=4, nsteps=5, arch="shared", dtype="float64")
+    rng = np.random.default_rng(5)
+    envs, model = a2cer.build(config, rng)
+    seg, obs, forwards = Trajectories.zeros(4, 1, 5, envs), envs.reset(), []
+    real_forward = model.forward
+    monkeypatch.setattr(model, "forward", lambda x: forwards.append(len(x)) or real_forward(x))
+    seen = set()
+    while seen != {True, False}:  # a batch with every row valid, and one with an autoreset row
+        obs, _, passes = a2cer.collect(envs, model, rng, obs, seg, 0, config)
+        assert len(passes) == 5 and forwards == 5 * [4]  # the acting passes, one per step
+        start, forwards[:] = model.flat_params.copy(), []
+        for reuse in (True, False):
+            model.flat_params[...] = start
+            a2cer.learn(model, a2cer.make_optimizer(model, config), envs, seg, config, passes if reuse else ())
+            if reuse:
+                stepped, calls = model.flat_params.copy(), list(forwards)
+        every_row = bool(seg.valid.all())
+        assert calls == ([] if every_row else [int(seg.valid.sum())]) and forwards == calls + [int(seg.valid.sum())]
+        np.testing.assert_allclose(stepped, model.flat_params, rtol=1e-12, atol=1e-15)
+        assert np.abs(stepped - start).max() > 1e-5
+        seen.add(every_row)
+        forwards.clear()
+        if every_row:  # and beside a past trajectory, (N, 2, T): the loss runs its own pass
+            a2cer.learn(model, a2cer.make_optimizer(model, config), envs, seg.concat(seg), config, passes)
+            assert forwards == [40]
+            forwards.clear()
+    envs.close()
+
+
 def test_learn_passes_the_configs_loss_weights(monkeypatch):
     config = a2cer.preset_config("CartPole-v1", nenvs=4, vf_coef=0.3, ent_coef=0.02)
     calls = loss_calls(monkeypatch)

@@ -148,6 +148,40 @@ def test_cnn_actor_critic_loss_gradients(arch):
     check_loss_gradients(model, obs, actions, returns, adv, weights, f"CNN {arch}")
 
 
+@pytest.mark.parametrize("images", [True, False])
+@pytest.mark.parametrize("arch", ["shared", "separate"])
+def test_joined_acting_passes_are_the_forward_pass_over_their_rows(images, arch):
+    """join_passes: T passes over N threads, joined, are the pass over the N T rows in the learning batch's (N, T)
+    order: outputs, every layer's cache and so the gradients. Bugs caught: rows joined step by step ((T, N)), a
+    layer's cache left from the last pass, a cache whose batch size is kept outside the arrays (Conv2d's input
+    shape, Flatten's) so that backward shapes dx for one step."""
+    rng = np.random.default_rng(4)
+    n, t, shape = 3, 4, ((10, 10, 2) if images else 5)
+    model = nets.ActorCritic(shape, "discrete", 3, rng, hidden=(6,), arch=arch, conv=((3, 4, 2), (4, 2, 2)))
+    for p in model.params.values():  # larger heads than the 0.01 init, so every row differs
+        p += 0.3 * rng.standard_normal(p.shape)
+    obs = rng.integers(0, 256, (n, t, *np.atleast_1d(shape))).astype(np.uint8 if images else np.float64)  # (N, T, ...)
+    passes = [(*model.forward(obs[:, i]), model.caches()) for i in range(t)]
+    model.value(obs[:, 0])  # collect's V(s_T) pass: other caches, which the join replaces
+    head, values = model.join_passes(passes)
+    model.backward(d_head := rng.standard_normal(head.shape), d_values := rng.standard_normal(len(values)))
+    joined = [[(k, np.copy(v)) for k, v in sorted(vars(layer).items()) if k not in ("params", "grads")]
+              for layer in model.layers]  # fmt: skip
+    grads = model.flat_grads.copy()
+
+    fresh_head, fresh_values = model.forward(obs.reshape(n * t, *obs.shape[2:]))  # (N T, ...)
+    model.backward(d_head, d_values)
+    np.testing.assert_allclose(head, fresh_head, rtol=1e-12)
+    np.testing.assert_allclose(values, fresh_values, rtol=1e-12)
+    for layer, cache in zip(model.layers, joined, strict=True):
+        fresh = [(k, v) for k, v in sorted(vars(layer).items()) if k not in ("params", "grads")]
+        assert [k for k, _ in cache] == [k for k, _ in fresh], type(layer).__name__
+        for (k, a), (_, b) in zip(cache, fresh, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, err_msg=f"{type(layer).__name__}.{k}")
+    np.testing.assert_allclose(grads, model.flat_grads, rtol=1e-10, atol=1e-14)
+    assert np.abs(grads).max() > 0.1
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("k", [2, 5, 9, 18])  # 9, 18: BeamRider's and the full Atari action sets (op.reduce)
 def test_categorical_gradients(seed, k):

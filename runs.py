@@ -20,7 +20,6 @@ import contextlib
 import ctypes
 import dataclasses
 import glob
-import io
 import json
 import math
 import os
@@ -29,6 +28,8 @@ import sys
 import time
 import zipfile
 from collections import deque
+from collections.abc import Callable
+from typing import BinaryIO
 
 import numpy as np
 
@@ -44,12 +45,16 @@ PROGRESS_FIELDS = (
 ).split()
 
 
-def write_atomic(path: str, text: str | bytes) -> None:
-    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``."""
+def write_atomic(path: str, text: str | bytes | Callable[[BinaryIO], None]) -> None:
+    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``. ``text`` may be a function
+    that writes the open (binary) file: a checkpoint is streamed to the disk, not made in memory first."""
     tmp = f"{path}.tmp{os.getpid()}"
     try:
-        with open(tmp, "wb" if isinstance(text, bytes) else "w") as f:
-            f.write(text)
+        with open(tmp, "w" if isinstance(text, str) else "wb") as f:
+            if callable(text):
+                text(f)
+            else:
+                f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -431,8 +436,7 @@ def write_checkpoint(path: str, model: nets.ActorCritic, opt: nets.RMSProp, extr
             raise FloatingPointError(f"parameter {k} is not finite: checkpoint not written")
     arrays = {f"param/{k}": v for k, v in model.params.items()}
     arrays.update({f"rmsprop/{k}": v for k, v in opt.state.items()})
-    np.savez(npz := io.BytesIO(), **arrays, **(extra or {}))
-    write_atomic(path, npz.getvalue())
+    write_atomic(path, lambda f: np.savez(f, **arrays, **(extra or {})))
 
 
 def read_checkpoint(path: str, model: nets.ActorCritic, opt: nets.RMSProp | None = None) -> dict[str, np.ndarray]:

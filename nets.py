@@ -420,8 +420,10 @@ class ActorCritic:
         """T forward passes over the same N threads as one over their N T rows, thread by thread and step by step
         ((N, T) order, the learning batch's): sets the caches, -> (head (N T, A), values (N T,)).
 
-        passes: (head (N, A), values (N,), ``caches()``) of each step. The same as ``forward`` over those rows
-        (bit for bit where the matrix products round a row alike at batch N and N T), without running it.
+        passes: (head (N, A), values (N,), ``caches()``) of each step. The same as ``forward`` over those rows,
+        without running it: bit for bit where the matrix products round a row alike at batch N and N T (it depends
+        on the kernels and shapes: OpenBLAS's SkylakeX, the Nature CNN or an MLP, N a multiple of 4, as in every
+        recorded run), else to rounding.
         """
         n = len(passes[0][1])
 

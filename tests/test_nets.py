@@ -182,6 +182,28 @@ def test_joined_acting_passes_are_the_forward_pass_over_their_rows(images, arch)
     assert np.abs(grads).max() > 0.1
 
 
+@pytest.mark.skipif(runs.blas_core() != "SkylakeX", reason="the recorded runs' BLAS kernels")
+@pytest.mark.parametrize("images", [True, False])
+def test_joined_passes_are_a_second_pass_bit_for_bit_with_the_recorded_runs_kernels(images):
+    """With OpenBLAS's SkylakeX kernels, float32 and 16 threads (the recorded runs'), the join gives the bits of a
+    second pass: reusing the passes left those runs as they were. Fails where the products round a row otherwise
+    at 16 and 80 rows (another OpenBLAS, other kernels), where the recorded runs would no longer repeat."""
+    rng = np.random.default_rng(5)
+    n, t, shape = 16, 5, ((84, 84, 4) if images else 4)  # the Pong and CartPole networks (the rounding is the shapes')
+    model = nets.ActorCritic(shape, "discrete", 6, rng, hidden=(512,) if images else (64, 64), arch="shared",
+                             activation="relu" if images else "tanh", dtype=np.float32)  # fmt: skip
+    obs = rng.integers(0, 256, (n, t, *np.atleast_1d(shape))).astype(np.uint8 if images else np.float32)
+    passes = [(*model.forward(obs[:, i]), model.caches()) for i in range(t)]
+    head, values = model.join_passes(passes)
+    model.backward(head, values)
+    grads = model.flat_grads.copy()
+    fresh_head, fresh_values = model.forward(obs.reshape(n * t, *obs.shape[2:]))
+    model.backward(fresh_head, fresh_values)
+    for joined, fresh in ((head, fresh_head), (values, fresh_values), (grads, model.flat_grads)):
+        assert joined.dtype == fresh.dtype == np.float32
+        np.testing.assert_array_equal(joined, fresh)
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("k", [2, 5, 9, 18])  # 9, 18: BeamRider's and the full Atari action sets (op.reduce)
 def test_categorical_gradients(seed, k):

@@ -431,8 +431,8 @@ class ActorCritic:
             return np.stack([a.reshape(n, -1) for a in arrays], axis=1).reshape(-1, *arrays[0].shape[1:])
 
         for layer, *caches in zip(self.layers, *(step[2] for step in passes), strict=True):
-            for name in caches[0]:
-                setattr(layer, name, join([cache[name] for cache in caches]))
+            for name in list(caches[0]):  # popped: each step's arrays freed once joined, before the backward pass
+                setattr(layer, name, join([cache.pop(name) for cache in caches]))
         return join([step[0] for step in passes]), join([step[1] for step in passes])
 
     def dist(self, head: np.ndarray) -> Categorical | DiagGaussian:

@@ -357,11 +357,10 @@ class ActorCritic:
         self.v_trunk = self.pi_trunk if arch == "shared" else make_trunk()
         self.pi_head = Linear(feat, action_dim, 0.01, rng, dtype)
         self.v_head = Linear(feat, 1, 1.0, rng, dtype)
-        trunk_layers = self.pi_trunk.layers + ([] if arch == "shared" else self.v_trunk.layers)
-        self.layers = [*trunk_layers, self.pi_head, self.v_head]  # every layer, each once
 
         layers = {"pi_head": self.pi_head, "v_head": self.v_head}
         trunks = {"trunk": self.pi_trunk} if arch == "shared" else {"pi_trunk": self.pi_trunk, "v_trunk": self.v_trunk}
+        self.layers = [*(layer for trunk in trunks.values() for layer in trunk.layers), self.pi_head, self.v_head]
         for name, trunk in trunks.items():
             layers.update({f"{name}.{i}": layer for i, layer in enumerate(trunk.param_layers)})
         self.pack(layers, action_dim if action_kind == "continuous" else 0)

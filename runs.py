@@ -45,16 +45,16 @@ PROGRESS_FIELDS = (
 ).split()
 
 
-def write_atomic(path: str, text: str | bytes | Callable[[BinaryIO], None]) -> None:
-    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``. ``text`` may be a function
-    that writes the open (binary) file: a checkpoint is streamed to the disk, not made in memory first."""
+def write_atomic(path: str, content: str | bytes | Callable[[BinaryIO], None]) -> None:
+    """Write ``content`` to a temporary file beside ``path``, then rename it over ``path``. ``content`` may be a
+    function that writes the open (binary) file: a checkpoint is streamed to the disk, not made in memory first."""
     tmp = f"{path}.tmp{os.getpid()}"
     try:
-        with open(tmp, "w" if isinstance(text, str) else "wb") as f:
-            if callable(text):
-                text(f)
+        with open(tmp, "w" if isinstance(content, str) else "wb") as f:
+            if callable(content):
+                content(f)
             else:
-                f.write(text)
+                f.write(content)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

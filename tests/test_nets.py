@@ -148,6 +148,11 @@ def test_cnn_actor_critic_loss_gradients(arch):
     check_loss_gradients(model, obs, actions, returns, adv, weights, f"CNN {arch}")
 
 
+def layer_state(layer) -> list[tuple[str, object]]:
+    """A layer's attributes but its parameters and gradients (its cache and settings), copied, by name."""
+    return [(k, np.copy(v)) for k, v in sorted(vars(layer).items()) if k not in ("params", "grads")]
+
+
 @pytest.mark.parametrize("images", [True, False])
 @pytest.mark.parametrize("arch", ["shared", "separate"])
 def test_joined_acting_passes_are_the_forward_pass_over_their_rows(images, arch):
@@ -165,16 +170,14 @@ def test_joined_acting_passes_are_the_forward_pass_over_their_rows(images, arch)
     model.value(obs[:, 0])  # collect's V(s_T) pass: other caches, which the join replaces
     head, values = model.join_passes(passes)
     model.backward(d_head := rng.standard_normal(head.shape), d_values := rng.standard_normal(len(values)))
-    joined = [[(k, np.copy(v)) for k, v in sorted(vars(layer).items()) if k not in ("params", "grads")]
-              for layer in model.layers]  # fmt: skip
-    grads = model.flat_grads.copy()
+    joined, grads = [layer_state(layer) for layer in model.layers], model.flat_grads.copy()
 
     fresh_head, fresh_values = model.forward(obs.reshape(n * t, *obs.shape[2:]))  # (N T, ...)
     model.backward(d_head, d_values)
     np.testing.assert_allclose(head, fresh_head, rtol=1e-12)
     np.testing.assert_allclose(values, fresh_values, rtol=1e-12)
     for layer, cache in zip(model.layers, joined, strict=True):
-        fresh = [(k, v) for k, v in sorted(vars(layer).items()) if k not in ("params", "grads")]
+        fresh = layer_state(layer)
         assert [k for k, _ in cache] == [k for k, _ in fresh], type(layer).__name__
         for (k, a), (_, b) in zip(cache, fresh, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-12, err_msg=f"{type(layer).__name__}.{k}")

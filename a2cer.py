@@ -42,6 +42,7 @@ import numpy as np
 
 import cli
 import evaluation
+import lock
 import nets
 import runs
 from envs import Envs, InputError, is_atari, is_mujoco
@@ -401,8 +402,7 @@ def update_once(run: Run) -> tuple[list[tuple[float, int, int, int]], dict]:
     """
     config, clock = run.config, run.seconds
     run.update += 1
-    # Algorithm 1: "Reset gradient" / "Synchronize thread-specific parameters" - the threads share one
-    # network, and learn() computes the gradients afresh, so there is nothing to reset or copy.
+    # Algorithm 1: "Reset gradient", "Synchronize thread-specific parameters": one shared network, gradients afresh
     t0, env_before = time.perf_counter(), run.envs.step_seconds
     run.obs, episodes, passes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)
     run.step += config.nenvs * config.nsteps
@@ -428,7 +428,7 @@ def train(config: Config) -> dict:
     config = resolve(config)
     cli.validate(config)
     with contextlib.ExitStack() as cleanup:  # undone in reverse order, however the run ends
-        cleanup.enter_context(runs.claim(config))  # the folder: locked, writable, no earlier run (or InputError)
+        cleanup.enter_context(lock.claim(config))  # the folder: locked, writable, no earlier run (or InputError)
         run = start_run(config)  # envs and checkpoint: the last checks that can fail, before anything is written
         cleanup.callback(run.envs.close)
         if config.resume and (done := runs.check_resume(config, run.step, run.n_updates, run.update)):

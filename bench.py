@@ -220,7 +220,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=1.5, help="seconds of each measurement")
     parser.add_argument("--json", action="store_true", help="print one JSON object per env instead of a table")
     parser.add_argument("--cnn", action="store_true", help="time the Atari CNN layer by layer against np.matmul")
+    parser.error = lambda message: parser.exit(2, f"bench.py: error: {message} (see --help)\n")  # one line
     args = parser.parse_args(argv)
+    for name in ("nenvs", "nsteps", "repeats", "seconds"):
+        if not 0 < getattr(args, name) < float("inf"):  # not NaN either
+            parser.error(f"--{name} must be above 0 and finite, got {getattr(args, name)}")
+    try:
+        for env_id in args.env:  # every id before the first is timed
+            envs.check_env_id(env_id)
+    except a2cer.InputError as e:
+        parser.error(str(e))
     if args.cnn:
         for batch in (16, 16 * 5):  # acting, learning (16 envs x 5 steps)
             rows = bench_cnn(batch, args.repeats, args.seconds / 5)
@@ -233,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     for env_id in args.env:
         try:
             result = bench_env(env_id, args.nenvs, args.nsteps, args.repeats, args.seconds)
-        except a2cer.InputError as e:
+        except a2cer.InputError as e:  # an env that cannot be made (a package missing)
             print(f"bench.py: error: {e}", file=sys.stderr)
             return 2
         results.append(result)

@@ -355,9 +355,12 @@ def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: in
 
 
 def typed_path(path: str) -> str:
-    """``path`` as the user would type it: relative inside the current folder, else absolute."""
+    """``path`` as the user would type it: relative inside the current folder (``./-x``: a word starting with a dash
+    would read as a flag), else absolute."""
     here = os.path.relpath(path)
-    return here if not here.startswith("..") else os.path.abspath(path)
+    if here.startswith(".."):
+        return os.path.abspath(path)
+    return f"./{here}" if here.startswith("-") else here
 
 
 def command(script: str, *args: str) -> str:

@@ -1,6 +1,8 @@
-"""One run per folder: the LOCK file in a run's folder, locked by the kernel while the run lives.
+"""One run per folder, and one per checkpoint: the claim a run takes before it writes anything (``claim``).
 
-``runs.claim`` takes it before a run writes anything and releases it however the run ends. The lock is
+A run's folder holds a LOCK file, locked by the kernel while the run lives; a checkpoint outside the folder (an
+outside ``--save``) has one beside it, ``<checkpoint>.lock``. ``claim`` takes them, with every check that can
+refuse the run, before anything is written or removed, and releases them however the run ends. The lock is
 ``flock``'s, not the process id inside the file (that is only for the messages): it ends with its process,
 by kill -9 too, so a killed run's LOCK is taken over, and of two runs that find one such LOCK only one gets it.
 The env workers a run forks (Atari) do not keep it: the lock ends with the run, not with a worker that hangs.
@@ -14,9 +16,111 @@ import os
 import stat
 import time
 
+import runs
 from envs import InputError
 
 HELD: set[int] = set()  # the open LOCK files of this process's runs
+
+
+@contextlib.contextmanager
+def claim(config):
+    """Hold ``config.logdir`` for this run: its LOCK file (and ``<checkpoint>.lock`` beside a --save outside it),
+    locked while the run lives, released however it ends.
+
+    Checks, before anything is written or removed, that the folder can be written (making it is the
+    test), that no live run uses it or the checkpoint (the lock of a killed process is taken over), that the
+    checkpoint's folder can be written, and that it holds no earlier run unless --resume or --overwrite.
+    Raises InputError saying what to do; folders it made are removed again if the run never starts.
+    """
+    made, lock_path, held = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK"), []
+    if os.path.lexists(os.path.normpath(config.logdir)) and not os.path.isdir(config.logdir):
+        raise InputError(f"--logdir {config.logdir} is a file, not a folder: choose another --logdir")
+    try:
+        try:
+            os.makedirs(config.logdir, exist_ok=True)
+            hold(lock_path, config.logdir, held)
+        except OSError as e:
+            raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
+        save_lock = f"{config.save}.lock"  # held by the run that saves there, when it saves outside its folder
+        if check_save(config, lock_path):
+            hold(save_lock, f"--save {config.save}", held)
+        elif is_locked(save_lock):
+            raise in_use(f"--save {config.save}", save_lock)
+        check_outputs(config)
+        yield
+    finally:
+        for fd, path in reversed(held):
+            release(fd, path)
+        for folder in made:  # deepest first: the folders this claim made, if nothing was written into them
+            with contextlib.suppress(OSError):
+                os.rmdir(folder)
+
+
+def hold(lock_path: str, what: str, held: list) -> None:
+    """Take the lock ``lock_path`` of ``what`` (a folder or a checkpoint) into ``held``; InputError if a live run
+    holds it."""
+    fd = take(lock_path)
+    if fd is None:
+        raise in_use(what, lock_path)
+    held.append((fd, lock_path))
+
+
+def in_use(what: str, lock_path: str) -> InputError:
+    holder = f"process {pid}" if (pid := read_pid(lock_path)) else "another process"
+    return InputError(f"{what} is in use by {holder}, a run: let it finish or stop it")
+
+
+def missing_folders(path: str) -> list[str]:
+    """The folders that ``os.makedirs(path)`` would create, deepest first."""
+    missing = []
+    while path and not os.path.exists(path):
+        missing.append(path)
+        path = os.path.dirname(path)
+    return missing
+
+
+def check_save(config, lock_path: str) -> bool:
+    """InputError unless --save names a writable file that is neither one of the run's own files nor the
+    checkpoint of a run in another folder (which --overwrite would delete). -> whether it is outside the folder."""
+    runs.check_writable(config.save, "--save")
+    own = [os.path.join(config.logdir, f) for f in (*runs.OUTPUTS, *runs.DERIVED)] + [lock_path]
+    if any(os.path.realpath(config.save) == os.path.realpath(p) for p in own):
+        raise InputError(f"--save {config.save} is one of the run's own files: name another, e.g. model.npz")
+    folder, owner = os.path.dirname(os.path.abspath(config.save)), None
+    outside = os.path.realpath(folder) != os.path.realpath(config.logdir)
+    if outside and (os.path.isfile(os.path.join(folder, "config.json")) or is_locked(os.path.join(folder, "LOCK"))):
+        raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
+    if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
+        with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it
+            owner = runs.checkpoint_owner(runs.read_checkpoint_config(config.save))
+    # In the run's folder a checkpoint is its own, wherever the folder has moved, but for another run's --save
+    if owner and os.path.realpath(owner) != os.path.realpath(config.logdir) and (outside or saves_to(owner, config)):
+        raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another --save")
+    return outside
+
+
+def saves_to(logdir: str, config) -> bool:
+    """Whether the run in ``logdir`` (if one is there) writes its checkpoint to ``config.save``."""
+    try:
+        return os.path.realpath(runs.stored_settings(logdir, {})["save"]) == os.path.realpath(config.save)
+    except InputError:
+        return False
+
+
+def check_outputs(config) -> None:
+    """Refuse a folder that holds an earlier run, unless --resume (which needs its checkpoint) or --overwrite."""
+    if config.resume:
+        if not os.path.isfile(config.save):
+            raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save}")
+        return
+    existing = [p for p in runs.output_paths(config) if os.path.exists(p)]
+    if existing == [config.save] and not config.overwrite:  # an empty folder, but a file where the checkpoint goes
+        raise InputError(f"--save {config.save} exists already: --overwrite replaces it, or choose another --save")
+    if existing and not config.overwrite:
+        raise InputError(
+            f"{config.logdir} already holds a run: pass --resume {config.logdir} to continue it, "
+            "--overwrite to replace it, or choose another --logdir"
+        )
 
 
 def take(lock_path: str) -> int | None:

@@ -65,9 +65,9 @@ def read_monitor(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
     path = os.path.join(run_dir, "monitor.csv")
     if not os.path.isfile(path):
         raise RunDirError(f"{run_dir}: no monitor.csv (is it an a2cer.py run directory?)")
-    with open(path) as f:
-        lines = f.read().splitlines()
     try:
+        with open(path) as f:
+            lines = f.read().splitlines()  # UnicodeDecodeError (a ValueError): not a text file
         header = lines[1].split(",") if len(lines) > 1 else []
         if not lines[0].startswith("#") or not {"r", "step"} <= set(header):
             raise ValueError("not in the Monitor format: a #{...} line, then r,l,t,thread,step")
@@ -94,7 +94,7 @@ def running_mean(returns: np.ndarray, window: int = 100) -> np.ndarray:
     """Mean of the last ``window`` returns at each episode (fewer at the start). (E,) -> (E,)."""
     c = np.concatenate([[0.0], np.cumsum(returns)])
     i = np.arange(1, len(returns) + 1)
-    lo = np.maximum(0, i - window)
+    lo = np.maximum(0, i - min(window, len(returns)))  # a window past the first episode: all of them
     return (c[i] - c[lo]) / (i - lo)
 
 
@@ -258,6 +258,17 @@ def seeds_note(run_dirs: list[str]) -> str:
 def legend_inches(panels: list[dict[str, list[str]]]) -> float:
     """Figure height to add for the tallest legend among ``panels`` (one dict of groups per panel)."""
     return LEGEND_FRAME_INCHES + LEGEND_INCHES_PER_CURVE * max(len(groups) for groups in panels)
+
+
+def unwritable(path: str) -> str | None:
+    """Why no file can be made beside ``path`` (its folder's error: missing, read-only, full), or None if one can."""
+    probe = os.path.join(os.path.dirname(os.path.abspath(path)), f".a2cer-probe{os.getpid()}")
+    try:
+        open(probe, "w").close()
+        os.remove(probe)
+    except OSError as e:
+        return e.strerror or str(e)
+    return None
 
 
 @contextlib.contextmanager
@@ -427,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None:  # beside the runs, never in the current folder
         folder = args.table2 or os.path.commonpath([os.path.abspath(r) for r in args.runs])
         args.out = os.path.join(os.path.relpath(folder), "table2.png" if args.table2 else "curves.png")
+    if not args.at and (why := unwritable(args.out)) is not None:  # before a figure is drawn
+        parser.error(f"cannot write {args.out} ({why}): give -o a file in another folder")
     try:
         if args.at:
             print(table_at(args.runs, args.at, args.window))
@@ -438,6 +451,9 @@ def main(argv: list[str] | None = None) -> int:
     except RunDirError as e:
         print(f"plots.py: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a full disk: no partial figure is left (via_temporary)
+        print(f"plots.py: {e}", file=sys.stderr)
+        return 1
     print(f"wrote {args.out}")
     return 0
 

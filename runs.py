@@ -34,7 +34,6 @@ from typing import BinaryIO
 import numpy as np
 
 import cli
-import lock
 import nets
 import plots
 from envs import Envs, InputError, check_env_id
@@ -247,38 +246,6 @@ def output_paths(config) -> list[str]:
     return [*(os.path.join(config.logdir, f) for f in OUTPUTS), config.save]
 
 
-@contextlib.contextmanager
-def claim(config):
-    """Hold ``config.logdir`` for this run: its LOCK file, locked while the run lives, released however it ends.
-
-    Checks, before anything is written or removed, that the folder can be written (making it is the
-    test), that no live process holds it (the lock of a killed process is taken over), that the
-    checkpoint's folder can be written, and that it holds no earlier run unless --resume or --overwrite.
-    Raises InputError saying what to do; folders it made are removed again if the run never starts.
-    """
-    made, lock_path, fd = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK"), None
-    if os.path.lexists(os.path.normpath(config.logdir)) and not os.path.isdir(config.logdir):
-        raise InputError(f"--logdir {config.logdir} is a file, not a folder: choose another --logdir")
-    try:
-        try:
-            os.makedirs(config.logdir, exist_ok=True)
-            fd = lock.take(lock_path)
-        except OSError as e:
-            raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
-        if fd is None:
-            holder = f"process {pid}" if (pid := lock.read_pid(lock_path)) else "another process"
-            raise InputError(f"{config.logdir} is in use by {holder}, a run: let it finish or stop it")
-        check_save(config, lock_path)
-        check_outputs(config)
-        yield
-    finally:
-        if fd is not None:
-            lock.release(fd, lock_path)
-        for folder in made:  # deepest first: the folders this claim made, if nothing was written into them
-            with contextlib.suppress(OSError):
-                os.rmdir(folder)
-
-
 def remove_stale_temporaries(config) -> None:
     """Remove the temporary files (``<output>.tmp<pid>``) that a part of this run killed while writing an output
     left in its folder (a checkpoint's is as large as the checkpoint), if their process is gone. Outside the
@@ -297,61 +264,12 @@ def remove_stale_temporaries(config) -> None:
                     os.remove(tmp)
 
 
-def missing_folders(path: str) -> list[str]:
-    """The folders that ``os.makedirs(path)`` would create, deepest first."""
-    missing = []
-    while path and not os.path.exists(path):
-        missing.append(path)
-        path = os.path.dirname(path)
-    return missing
-
-
 def check_writable(path: str, flag: str) -> None:
     """InputError unless a file can be created beside ``path`` (its folder exists and takes a file)."""
     if os.path.isdir(path):
         raise InputError(f"{flag} {path} is a folder: name a file")
-    folder = os.path.dirname(os.path.abspath(path))
-    probe = os.path.join(folder, f".a2cer-probe{os.getpid()}")
-    try:
-        open(probe, "w").close()
-        os.remove(probe)
-    except OSError as e:
-        raise InputError(f"{flag} {path}: cannot write to {folder} ({e.strerror})") from None
-
-
-def check_save(config, lock_path: str) -> None:
-    """InputError unless --save names a writable file that is neither one of the run's own files nor the
-    checkpoint of a run in another folder (which --overwrite would delete)."""
-    check_writable(config.save, "--save")
-    own = [os.path.join(config.logdir, f) for f in (*OUTPUTS, *DERIVED)] + [lock_path]
-    if any(os.path.realpath(config.save) == os.path.realpath(p) for p in own):
-        raise InputError(f"--save {config.save} is one of the run's own files: name another, e.g. model.npz")
-    folder, owner = os.path.dirname(os.path.abspath(config.save)), None
-    if os.path.realpath(folder) == os.path.realpath(config.logdir):
-        return  # a checkpoint in the run's own folder is its own, wherever the folder has moved
-    if os.path.isfile(os.path.join(folder, "config.json")) or lock.is_locked(os.path.join(folder, "LOCK")):
-        raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
-    if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
-        with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it
-            owner = checkpoint_owner(read_checkpoint_config(config.save))
-    if owner and os.path.realpath(owner) != os.path.realpath(config.logdir):
-        raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another file")
-
-
-def check_outputs(config) -> None:
-    """Refuse a folder that holds an earlier run, unless --resume (which needs its checkpoint) or --overwrite."""
-    if config.resume:
-        if not os.path.isfile(config.save):
-            raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save}")
-        return
-    existing = [p for p in output_paths(config) if os.path.exists(p)]
-    if existing == [config.save] and not config.overwrite:  # an empty folder, but a file where the checkpoint goes
-        raise InputError(f"--save {config.save} exists already: --overwrite replaces it, or choose another --save")
-    if existing and not config.overwrite:
-        raise InputError(
-            f"{config.logdir} already holds a run: pass --resume {config.logdir} to continue it, "
-            "--overwrite to replace it, or choose another --logdir"
-        )
+    if (why := plots.unwritable(path)) is not None:
+        raise InputError(f"{flag} {path}: cannot write to {os.path.dirname(os.path.abspath(path))} ({why})")
 
 
 def already_finished(config, summary: dict) -> dict:
@@ -381,9 +299,12 @@ def check_resume(config, step: int, n_updates: int, update: int) -> dict | None:
         return None
     try:
         with open(os.path.join(config.logdir, "summary.json")) as f:
-            return json.load(f)
+            summary = json.load(f)
     except (OSError, ValueError):
         return None  # no summary (a kill -9 at the very end): finishing writes it
+    # An earlier part's summary (a kill after this checkpoint), or a stop's: finishing writes this one's
+    finished = isinstance(summary, dict) and summary.get("steps") == step and not summary.get("interrupted")
+    return summary if finished else None
 
 
 def stored_settings(logdir: str, overrides: dict) -> dict:
@@ -543,6 +464,14 @@ def load_checkpoint(
         extra = read_checkpoint(path, model, opt)
     except ValueError as e:
         raise InputError(str(e)) from None
+    if config is not None and config.resume:  # what start_run restores besides (a file made by hand may lack it)
+        try:
+            np.random.default_rng().bit_generator.state = json.loads(str(extra["rng"]))  # a state it takes
+            fits = extra["counters"].shape == (2,) and extra["counters"].dtype.kind in "iu"
+        except (ValueError, KeyError, TypeError):
+            fits = False
+        if not fits:
+            raise InputError(f"cannot resume {config.logdir}: {path} has no readable RNG state and step counters")
     envs.load_state_dict(extra)
     return extra
 
@@ -553,8 +482,10 @@ def load_checkpoint(
 
 def finish(config, run, episodes: int, recent: deque, progress: cli.ProgressLine, signal_name: str | None) -> dict:
     """Write summary.json for ``run`` (an ``a2cer.Run``) and say how it ended: solved or not, by the env's reward
-    threshold. -> the summary."""
+    threshold. A stop signalled in the last update or during the last checkpoint is no stop: the run has finished.
+    -> the summary."""
     progress.done()
+    signal_name = signal_name if run.update < run.n_updates else None
     threshold = solved_threshold(config.env)
     first = None
     if threshold is not None and episodes:
@@ -582,10 +513,11 @@ def finish(config, run, episodes: int, recent: deque, progress: cli.ProgressLine
         total = summary["seconds_total"]  # None: resumed from an older checkpoint, so this part's seconds alone
         wall = f"{summary['seconds']:.0f} s, this part" if total is None else f"{total:.0f} s"
         print(cli.end_message(run.step, wall, len(recent), mean, threshold, first, signal_name))
-        print(f"outputs in {config.logdir}; plot them with: {cli.command(plots.__file__, config.logdir)}")
+        logdir = cli.typed_path(config.logdir)  # ./-x, not -x (a flag)
+        print(f"outputs in {config.logdir}; plot them with: {cli.command(plots.__file__, logdir)}")
         if signal_name:
             a2cer_py = os.path.join(os.path.dirname(plots.__file__), "a2cer.py")
-            print(f"continue with: {cli.command(a2cer_py, '--resume', config.logdir)}")
+            print(f"continue with: {cli.command(a2cer_py, '--resume', logdir)}")
     return summary
 
 

@@ -26,6 +26,7 @@ its run, which are written to the same layout as a local sweep's.
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import json
 import os
@@ -182,24 +183,41 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
         steps = args.total_steps or plots.TABLE2_ENVS[env][1]
         for setting in settings:
             for seed in args.seeds:
-                flags = [*shlex.split(setting), *common_flags(setting, args.flags), "--env", env, "--seed", str(seed)]
-                flags += ["--total-steps", str(steps), "--quiet"]
+                flags = [*shlex.split(setting), *common_flags(setting, args.flags), *sweep_flags(env, seed, steps)]
                 run_dir = os.path.join(args.out, env, f"{run_name(setting)}__seed{seed}")
                 jobs.append(Job(env, setting, seed, flags, run_dir))
     return jobs
 
 
+def sweep_flags(env: str, seed: int, steps: int) -> list[str]:
+    """The a2cer.py flags the sweep gives each run after its setting and --flags (and --logdir: ``run_dir``)."""
+    return ["--env", env, "--seed", str(seed), "--total-steps", str(steps), "--quiet"]
+
+
+SWEEPS_OWN = {"env", "seed", "total_steps", "logdir", "save", "overwrite"}  # of each run: the sweep sets them
+
+
 def bad_job(jobs: list[Job]) -> str | None:
-    """The first job that a2cer.py would refuse (an unknown flag, a value out of range, an env it cannot make), or
-    whose folder holds a run of other settings (another --flags: it would be taken as finished, or resumed),
-    found before any run starts; -> its one-line message, or None."""
+    """The first job that a2cer.py would refuse (an unknown flag, a value out of range, an env it cannot make),
+    that gives a flag the sweep sets itself (``SWEEPS_OWN``, --resume, --eval), that shares its folder with another
+    (a repeated seed or setting), or whose folder holds a run of other settings (another --flags: it would be
+    taken as finished, or resumed), found before any run starts; -> its one-line message, or None."""
     import a2cer  # its limit of one BLAS thread is what every run gets anyway
 
+    folders = collections.Counter(job.run_dir for job in jobs)
     for job in jobs:
+        if folders[job.run_dir] > 1:
+            return f"two runs of the sweep would share {job.run_dir}: give each seed and setting once"
+        given = job.flags[: -len(sweep_flags(job.env, job.seed, 0))]  # the setting's and --flags'
         try:
             args = cli.parse(a2cer.Config, job.flags)[0]
+            mine, resume, episodes, _ = cli.parse(a2cer.Config, given)
         except InputError as e:  # a malformed flag
             return f"--setting {job.setting!r}: {str(e).removesuffix(' (see --help)')} (see a2cer.py --help)"
+        owned = [cli.flag(k) for k in sorted(SWEEPS_OWN & set(mine))]
+        owned += ["--resume"] * (resume is not None) + ["--eval"] * (episodes is not None)
+        if owned:
+            return f"--setting {job.setting!r} with --flags: {', '.join(owned)} is the sweep's to give each run"
         try:
             config = a2cer.resolve(a2cer.preset_config(**args))
             cli.validate(config)
@@ -337,12 +355,26 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.envs = args.envs or list(plots.TABLE2_ENVS)
     elif not (args.envs and args.setting and args.total_steps):
         parser.error("give --env, --setting (one or more) and --total-steps, or --table2")
+    existing = next(p for p in (args.out, *parents(args.out)) if os.path.lexists(p))  # the folder or its nearest
+    if not os.path.isdir(existing):
+        parser.error(f"--out {args.out}: {existing} is a file, not a folder: choose another --out")
+    if not args.summary and not os.access(existing, os.W_OK | os.X_OK):  # a look at a sweep only reads it
+        parser.error(f"--out {args.out}: cannot write to {existing}")
     for text in [*(args.setting or []), args.flags]:
         try:
             shlex.split(text)
         except ValueError as e:  # an unclosed quote
             parser.error(f"cannot split {text!r} into a2cer.py flags ({e})")
     return args
+
+
+def parents(path: str) -> list[str]:
+    """The folders above ``path``, nearest first, to the root."""
+    path, above = os.path.abspath(path), []
+    while (up := os.path.dirname(path)) != path:
+        above.append(up)
+        path = up
+    return above
 
 
 def threshold(args: argparse.Namespace) -> Callable[[str], float | None]:

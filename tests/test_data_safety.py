@@ -223,12 +223,12 @@ def test_a_full_disk_names_the_last_good_checkpoint_and_resume_works_after(tmp_p
 def test_the_lock_is_the_kernels_and_holds_the_pid(tmp_path):
     # A second claim, from another open file as another process makes, is refused while the first one holds.
     config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
-    with runs.claim(config):
+    with lock.claim(config):
         assert (tmp_path / "run" / "LOCK").read_text().strip() == str(os.getpid())
         assert sorted(os.listdir(tmp_path / "run")) == ["LOCK"]  # no temporary file left beside it
         assert lock.is_locked(str(tmp_path / "run" / "LOCK"))
         with pytest.raises(a2cer.InputError, match=f"is in use by process {os.getpid()}"):
-            with runs.claim(config):
+            with lock.claim(config):
                 pass
     assert not (tmp_path / "run").exists()  # nothing was written: the folder it made is gone again
 
@@ -246,10 +246,10 @@ def test_a_held_folder_is_refused_whatever_its_lock_file_reads(tmp_path):
     # Two runs finding one stale LOCK both read a dead pid; the first takes the folder, and the second, on what
     # it read, would take it too (it did when the pid in the file was the lock): the held lock refuses it.
     config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
-    with runs.claim(config):
+    with lock.claim(config):
         (tmp_path / "run" / "LOCK").write_text("999999999\n")  # no such process
         with pytest.raises(a2cer.InputError, match="is in use by"):
-            with runs.claim(config):
+            with lock.claim(config):
                 pass
         assert lock.is_locked(str(tmp_path / "run" / "LOCK"))
 
@@ -386,7 +386,7 @@ def test_a_stale_read_only_lock_is_taken_over(run_folder):
     config = a2cer.cli.config_from_dict(a2cer.Config, runs.stored_settings(str(run_folder), {}), resume=True)
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(lock.os, "open", refuse_writing_the_lock)
-        with runs.claim(a2cer.resolve(config)):
+        with lock.claim(a2cer.resolve(config)):
             assert (run_folder / "LOCK").read_text() == f"{os.getpid()}\n"
 
 
@@ -396,9 +396,9 @@ def test_a_run_s_lock_ends_with_it_not_with_its_forked_workers(tmp_path):
     script = f"""
 import os, sys, time
 sys.path.insert(0, {ROOT!r})
-import a2cer, runs
+import a2cer, lock
 config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir={str(logdir)!r}))
-with runs.claim(config):
+with lock.claim(config):
     worker = os.fork()
     if worker == 0:
         time.sleep(60)
@@ -458,7 +458,7 @@ def test_a_lock_that_cannot_be_made_read_or_locked_says_why_and_leaves_nothing(t
         patch.setattr(lock.os, "open", open_refused if refused != "flock" else real_open)
         patch.setattr(lock.fcntl, "flock", no_locks if refused == "flock" else real_flock)
         with pytest.raises(a2cer.InputError, match=message):
-            with runs.claim(config):
+            with lock.claim(config):
                 pass
     assert os.listdir(tmp_path) == ([] if refused != "read" else ["a"])  # the folders it made are gone again
 
@@ -483,7 +483,7 @@ def test_a_stale_read_only_lock_that_may_not_be_removed_says_so(tmp_path, monkey
     monkeypatch.setattr(lock.os, "remove", sticky)
     config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
     with pytest.raises(a2cer.InputError, match="cannot write the run folder .*: Operation not permitted"):
-        with runs.claim(config):
+        with lock.claim(config):
             pass
 
 
@@ -516,9 +516,9 @@ def test_a_fifo_named_lock_beside_a_save_does_not_hang_the_check(tmp_path):
 
 def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):
     config = a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / "run")))
-    with runs.claim(config):
+    with lock.claim(config):
         os.remove(tmp_path / "run" / "LOCK")  # removed by hand: the run still ends as it would
-    with runs.claim(config):
+    with lock.claim(config):
         os.remove(tmp_path / "run" / "LOCK")
         (tmp_path / "run" / "LOCK").write_text("1\n")  # another LOCK in its place, another run's
     assert (tmp_path / "run" / "LOCK").read_text() == "1\n"
@@ -533,6 +533,10 @@ def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):
          "cannot split"),
         (["plots.py", "RUN", "-o", "curves.csv"], "give a .png, .pdf, .svg or .jpg file"),
         (["plots.py", "RUN", "-o", "NOFOLDER/curves.png"], "its folder does not exist"),
+        (["plots.py", "RUN", "-o", "/proc/curves.png"], "cannot write /proc/curves.png"),  # found after drawing
+        (["bench.py", "--nenvs", "0"], "--nenvs must be above 0"),  # ZeroDivisionError
+        (["bench.py", "--repeats", "0"], "--repeats must be above 0"),  # IndexError
+        (["bench.py", "--env", "CartPole-v1", "Foo-v1", "--json"], "unknown environment id 'Foo-v1'"),  # timed CartPole
     ],
 )  # fmt: skip
 def test_more_bad_input_is_one_line(run_folder, tmp_path, command, message):
@@ -543,7 +547,9 @@ def test_more_bad_input_is_one_line(run_folder, tmp_path, command, message):
     out = subprocess.run([sys.executable, os.path.join(ROOT, command[0]), *args], capture_output=True, text=True)
     assert out.returncode == 2, (out.returncode, out.stderr)
     assert message in out.stderr and "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
-    assert not (tmp_path / "sweep").exists() and sorted(os.listdir(tmp_path)) == ["folder.gif", "home"]
+    assert (
+        out.stdout == "" and not (tmp_path / "sweep").exists()
+    )  # nothing done (bench.py: no env timed) and sorted(os.listdir(tmp_path)) == ["folder.gif", "home"]
 
 
 def test_too_many_envs_for_the_memory_is_one_line_and_writes_nothing(tmp_path):
@@ -689,3 +695,117 @@ print("steps", summary["steps"])
         "progress.csv",
         "summary.json",
     ]
+
+
+def test_overwrite_of_a_folder_holding_another_runs_checkpoint_is_refused_but_a_copys_is_replaced(tmp_path):
+    # check_save took a checkpoint in the run's own folder for its own: --overwrite deleted the outside --save of a
+    # run elsewhere, which could not be resumed after.
+    run_from(tmp_path, "a", "f2/model.npz")
+    theirs = files_of(tmp_path / "f2")
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "f2"), "--overwrite")
+    assert_one_line_error(
+        out, f"--save {tmp_path / 'f2' / 'model.npz'} is the checkpoint of the run in {tmp_path / 'a'}"
+    )
+    assert files_of(tmp_path / "f2") == theirs
+    out = cli("--resume", str(tmp_path / "a"), "--total-steps", "800", "--quiet")
+    assert out.returncode == 0, out.stderr
+    run_from(tmp_path, "b", "b/model.npz")
+    shutil.copytree(tmp_path / "b", tmp_path / "copy")  # its checkpoint names b as its writer, whose own is b's
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "copy"), "--overwrite", "--quiet")
+    assert out.returncode == 0, out.stderr
+
+
+def test_a_save_outside_the_folder_is_held_by_its_run_against_a_second(tmp_path):
+    # Two runs started at once with one outside --save both passed the checks (the file did not exist yet) and
+    # wrote over each other's checkpoint; so could a run whose folder holds it.
+    def config(logdir, save=""):
+        return a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / logdir), save=save, quiet=True))
+
+    shared = str(tmp_path / "f" / "model.npz")
+    (tmp_path / "f").mkdir()
+    with lock.claim(config("a", shared)):
+        assert lock.is_locked(shared + ".lock")
+        for second in (config("b", shared), config("f")):  # the same --save, and the folder it is in
+            with pytest.raises(a2cer.InputError, match=f"--save {shared} is in use by process {os.getpid()}, a run"):
+                with lock.claim(second):
+                    pass
+    assert sorted(os.listdir(tmp_path / "f")) == []  # the lock is gone with its run
+    with lock.claim(config("b", shared)):
+        pass
+
+
+def test_a_stop_in_the_last_update_is_a_finished_run(tmp_path):
+    # A SIGTERM during the last update (or the last checkpoint) marked the finished run as stopped: exit 143, and
+    # every --resume after it said "has finished" and exited 143 again, so sweep.py counted it as failed.
+    script = f"""
+import os, signal, sys
+sys.path.insert(0, {ROOT!r})
+import a2cer
+real_update = a2cer.update_once
+def update_once(run):
+    if run.update + 1 == run.n_updates:
+        os.kill(os.getpid(), signal.SIGTERM)
+    return real_update(run)
+a2cer.update_once = update_once
+sys.exit(a2cer.main(["--total-steps", "400", "--quiet", "--logdir", {str(tmp_path / "run")!r}]))
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, (out.returncode, out.stdout, out.stderr)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert (summary["steps"], summary["interrupted"], summary["signal"]) == (400, False, None)
+
+
+@pytest.mark.parametrize("left", ["an earlier part's summary", "a stop's summary"])
+def test_resume_of_a_run_whose_summary_is_not_its_last_steps_writes_that_summary(run_folder, left):
+    # A kill after an extension's last checkpoint left the first part's summary.json: --resume trusted it ("has
+    # finished: 400 steps"), wrote nothing and exited 0, and a sweep ran the job again each time.
+    out = cli("--resume", str(run_folder), "--total-steps", "800", "--quiet")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((run_folder / "summary.json").read_text())
+    stale = {**summary, "steps": 400} if left == "an earlier part's summary" else {**summary, "interrupted": True}
+    (run_folder / "summary.json").write_text(
+        json.dumps({**stale, "signal": "SIGINT" if stale["steps"] == 800 else None})
+    )
+    out = cli("--resume", str(run_folder), "--total-steps", "800")
+    assert out.returncode == 0 and "has finished" not in out.stdout, (out.stdout, out.stderr)
+    summary = json.loads((run_folder / "summary.json").read_text())
+    assert (summary["steps"], summary["interrupted"]) == (800, False)
+    out = cli("--resume", str(run_folder), "--total-steps", "800")
+    assert out.returncode == 0 and "has finished: 800 steps" in out.stdout
+
+
+def test_plots_says_in_one_line_what_it_cannot_read_or_write(run_folder, tmp_path, monkeypatch, capsys):
+    # A binary monitor.csv was a UnicodeDecodeError, a full disk an OSError traceback, --window 1e20 an OverflowError.
+    import matplotlib.figure
+
+    shutil.copytree(run_folder, tmp_path / "binary")
+    (tmp_path / "binary" / "monitor.csv").write_bytes(b"\xff\xfe")
+    assert plots.main([str(tmp_path / "binary")]) == 2
+    assert "malformed monitor.csv" in capsys.readouterr().err
+    assert plots.main([str(run_folder), "-o", str(tmp_path / "big.png"), "--window", str(10**20)]) == 0
+    assert (tmp_path / "big.png").exists()  # a window past the run's episodes: all of them
+
+    def full_disk(self, path, **kwargs):
+        with open(path, "wb") as f:
+            f.write(b"partial")
+        raise OSError(28, "No space left on device", path)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", full_disk)
+    capsys.readouterr()
+    assert plots.main([str(run_folder), "-o", str(tmp_path / "full.png")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("plots.py: [Errno 28] No space left on device") and err.count("\n") == 1
+    assert sorted(os.listdir(tmp_path)) == ["big.png", "binary", "home"]  # no partial figure
+
+
+@pytest.mark.parametrize("broken", ["rng", "counters"])
+def test_a_resume_from_a_checkpoint_without_its_rng_or_counters_is_one_line(run_folder, broken):
+    # Its CRCs fine, an rng that is not JSON (or no counters) was a JSONDecodeError (KeyError) traceback.
+    with np.load(run_folder / "model.npz") as data:
+        arrays = dict(data)
+    arrays = {**arrays, "rng": np.array("{")} if broken == "rng" else {k: arrays[k] for k in arrays if k != broken}
+    np.savez(run_folder / "model.npz", **arrays)
+    before = files_of(run_folder)
+    out = cli("--resume", str(run_folder), "--total-steps", "800")
+    assert_one_line_error(out, "has no readable RNG state and step counters")
+    assert files_of(run_folder) == before

@@ -509,6 +509,34 @@ def test_a_sweep_refuses_a_bad_setting_before_any_run_starts(tmp_path, setting, 
     assert not (tmp_path / "sweep").exists()
 
 
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--setting", "--buffer 0 --save m.npz"], "--setting '--buffer 0 --save m.npz' with --flags: --save is the"),
+        (["--flags", "--eval 1 --seed 3"], "--setting '--buffer 0' with --flags: --seed, --eval is the"),
+        (["--seeds", "2", "2"], "two runs of the sweep would share {out}/CartPole-v1/buffer_0__seed2: give each seed"),
+        (
+            ["--out", "{file}/sub"],
+            "--out {file}/sub: {file} is a file, not a folder: choose another --out (see --help)",
+        ),
+    ],
+)
+def test_a_sweep_refuses_flags_and_folders_that_it_cannot_run_before_any_run_starts(tmp_path, extra, message):
+    # --save or --eval in a setting failed every run (or trained them again from scratch at each sweep), a
+    # repeated seed ran two jobs in one folder, and an --out under a file was a traceback after "1 runs to do".
+    out, file = tmp_path / "sweep", tmp_path / "file"
+    file.write_text("")
+    cmd = [sys.executable, os.path.join(ROOT, "sweep.py"), "--out", str(out), "--env", "CartPole-v1"]
+    cmd += ["--total-steps", "400", "--setting", "--buffer 0", *(a.format(file=file) for a in extra)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stdout == "", (done.stdout, done.stderr)
+    assert (
+        done.stderr.startswith(f"sweep.py: error: {message.format(out=out, file=file)}")
+        and done.stderr.count("\n") == 1
+    )
+    assert not out.exists()
+
+
 def test_a_sweep_with_other_flags_refuses_the_folders_of_the_earlier_one(tmp_path):
     # Run folders are named by --setting alone: a second sweep into the same --out with other --flags took the
     # first one's runs as its own finished ones.

@@ -171,7 +171,9 @@ def finish_line(tmp_path, capsys, env, earlier_seconds):
     config = a2cer.resolve(a2cer.preset_config(env, logdir=str(tmp_path / env)))
     os.makedirs(config.logdir)
     phases = dict.fromkeys(a2cer.PHASES, 0.0)
-    run = types.SimpleNamespace(step=40, update=1, seconds=phases, started=time.time(), earlier_seconds=earlier_seconds)
+    run = types.SimpleNamespace(
+        step=40, update=1, n_updates=1, seconds=phases, started=time.time(), earlier_seconds=earlier_seconds
+    )
     summary = runs.finish(config, run, 0, collections.deque(), a2cer.cli.ProgressLine(40, True), None)
     return summary, capsys.readouterr().out.splitlines()[0]
 
@@ -328,3 +330,13 @@ def test_the_printed_commands_run_as_pasted_with_spaces_in_the_path(tmp_path, mo
     assert line.endswith(f"--resume '{logdir}'") and summary["steps"] == 400
     out = subprocess.run(line + " --total-steps 480 --quiet", shell=True, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
+
+
+def test_the_printed_commands_run_as_pasted_for_a_folder_named_like_a_flag(tmp_path, monkeypatch, capsys):
+    # "plot them with: python plots.py -dash" and "--resume -dash" read the folder as a flag (exit 2).
+    monkeypatch.chdir(tmp_path)
+    a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, logdir="-dash"))
+    plot = capsys.readouterr().out.split("plot them with: ")[1].splitlines()[0]
+    assert plot.endswith(" ./-dash")
+    out = subprocess.run(plot, shell=True, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and (tmp_path / "-dash" / "curves.png").exists(), out.stderr

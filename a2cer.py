@@ -1,7 +1,7 @@
 """A2CER: advantage actor-critic with experience replay (the paper's Algorithm 1), in plain NumPy.
 
     python a2cer.py --env CartPole-v1 --buffer 10 --sample 5     # A2C with replay (Sec. III-B)
-    python a2cer.py --env CartPole-v1 --buffer 0                 # A2C, no replay (--preset paper: Sec. IV-A's)
+    python a2cer.py --env CartPole-v1 --buffer 0                 # A2C, no replay (+ --preset paper: Sec. IV-A's)
 
 The N "threads" of Algorithm 1 are the N members of a synchronous vector env (``envs.py``); they share
 one network (``nets.py``), so "synchronize thread-specific parameters" is implicit. Each update:

@@ -16,6 +16,7 @@ import os
 import stat
 import time
 
+import cli
 import runs
 from envs import InputError
 
@@ -41,11 +42,16 @@ def claim(config):
             hold(lock_path, config.logdir, held)
         except OSError as e:
             raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
-        save_lock = f"{config.save}.lock"  # held by the run that saves there, when it saves outside its folder
-        if check_save(config, lock_path):
-            hold(save_lock, f"--save {config.save}", held)
+        check_save_name(config, lock_path)
+        save_lock, outside = f"{config.save}.lock", saves_outside(config)
+        if outside:  # taken before check_save_owner: of two runs that race for one checkpoint, one sees the other
+            try:
+                hold(save_lock, f"--save {config.save}", held)
+            except OSError as e:
+                raise InputError(f"--save {config.save}: cannot make its lock {save_lock} ({e.strerror})") from None
         elif is_locked(save_lock):
             raise in_use(f"--save {config.save}", save_lock)
+        check_save_owner(config, outside)
         check_outputs(config)
         yield
     finally:
@@ -79,15 +85,25 @@ def missing_folders(path: str) -> list[str]:
     return missing
 
 
-def check_save(config, lock_path: str) -> bool:
-    """InputError unless --save names a writable file that is neither one of the run's own files nor the
-    checkpoint of a run in another folder (which --overwrite would delete). -> whether it is outside the folder."""
+def check_save_name(config, lock_path: str) -> None:
+    """InputError unless --save names a writable file that is not one of the run's own files nor a lock's name."""
     runs.check_writable(config.save, "--save")
     own = [os.path.join(config.logdir, f) for f in (*runs.OUTPUTS, *runs.DERIVED)] + [lock_path]
-    if any(os.path.realpath(config.save) == os.path.realpath(p) for p in own):
-        raise InputError(f"--save {config.save} is one of the run's own files: name another, e.g. model.npz")
+    if any(os.path.realpath(config.save) == os.path.realpath(p) for p in own) or config.save.endswith(".lock"):
+        raise InputError(
+            f"--save {config.save} is one of the run's own files or a lock's: name another, e.g. model.npz"
+        )
+
+
+def saves_outside(config) -> bool:
+    """Whether --save is outside the run's folder."""
+    return os.path.realpath(os.path.dirname(os.path.abspath(config.save))) != os.path.realpath(config.logdir)
+
+
+def check_save_owner(config, outside: bool) -> None:
+    """InputError when --save is the checkpoint of a run in another folder (which --overwrite would delete), or
+    outside the run's folder, in another run's."""
     folder, owner = os.path.dirname(os.path.abspath(config.save)), None
-    outside = os.path.realpath(folder) != os.path.realpath(config.logdir)
     if outside and (os.path.isfile(os.path.join(folder, "config.json")) or is_locked(os.path.join(folder, "LOCK"))):
         raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
     if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
@@ -96,7 +112,6 @@ def check_save(config, lock_path: str) -> bool:
     # In the run's folder a checkpoint is its own, wherever the folder has moved, but for another run's --save
     if owner and os.path.realpath(owner) != os.path.realpath(config.logdir) and (outside or saves_to(owner, config)):
         raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another --save")
-    return outside
 
 
 def saves_to(logdir: str, config) -> bool:
@@ -118,7 +133,7 @@ def check_outputs(config) -> None:
         raise InputError(f"--save {config.save} exists already: --overwrite replaces it, or choose another --save")
     if existing and not config.overwrite:
         raise InputError(
-            f"{config.logdir} already holds a run: pass --resume {config.logdir} to continue it, "
+            f"{config.logdir} already holds a run: pass --resume {cli.typed_path(config.logdir)} to continue it, "
             "--overwrite to replace it, or choose another --logdir"
         )
 
@@ -135,8 +150,9 @@ def take(lock_path: str) -> int | None:
     for attempt in range(10):
         time.sleep(0.01 * attempt)
         with contextlib.suppress(FileNotFoundError):  # none there (or just removed): made below
-            if is_not_a_lock(os.lstat(lock_path)):
-                raise InputError(f"{lock_path} is not a run's LOCK (a link, a folder?): remove it, then run again")
+            if is_not_a_lock(os.lstat(lock_path)) or holds_no_pid(lock_path):
+                raise InputError(f"{lock_path} is not a run's lock (a link, a folder, a file of other data?): "
+                                 "move it away, then run again")  # fmt: skip
         try:
             fd, writable = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644), True
         except PermissionError:  # a read-only LOCK (another user's): locked to test it, and replaced if stale
@@ -202,6 +218,19 @@ def is_not_a_lock(st: os.stat_result) -> bool:
     """A symbolic or hard link, a folder, a FIFO: a file whose writing would reach another (a LOCK being removed,
     with no link left, is none of these)."""
     return not stat.S_ISREG(st.st_mode) or st.st_nlink > 1
+
+
+def holds_no_pid(lock_path: str) -> bool:
+    """A file with something else in it than the process id a run writes (empty: a run killed before it wrote)."""
+    try:
+        fd = os.open(lock_path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW)
+        try:
+            text = os.read(fd, 32)
+        finally:
+            os.close(fd)
+    except OSError:
+        return False  # unreadable (another user's): take says so
+    return bool(text) and not text.strip().isdigit()
 
 
 def is_locked(lock_path: str) -> bool:

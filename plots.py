@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import glob
 import json
 import os
 import sys
@@ -64,7 +65,7 @@ def read_monitor(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
     """(steps, returns) of every finished episode of a run, sorted by the step at which it ended."""
     path = os.path.join(run_dir, "monitor.csv")
     if not os.path.isfile(path):
-        raise RunDirError(f"{run_dir}: no monitor.csv (is it an a2cer.py run directory?)")
+        raise not_a_run(run_dir, "monitor.csv")
     try:
         with open(path) as f:
             lines = f.read().splitlines()  # UnicodeDecodeError (a ValueError): not a text file
@@ -73,6 +74,8 @@ def read_monitor(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
             raise ValueError("not in the Monitor format: a #{...} line, then r,l,t,thread,step")
         body = lines[2:]  # no rows yet: empty arrays (np.loadtxt would warn)
         rows = np.loadtxt(body, delimiter=",", ndmin=2).reshape(-1, len(header)) if body else np.zeros((0, len(header)))
+    except OSError as e:  # unreadable: bad input (exit 2), not a write that failed
+        raise RunDirError(f"{run_dir}: cannot read monitor.csv ({e.strerror})") from None
     except (ValueError, IndexError) as e:
         raise RunDirError(f"{run_dir}: malformed monitor.csv ({e})") from None
     steps, returns = rows[:, header.index("step")], rows[:, header.index("r")]
@@ -80,9 +83,21 @@ def read_monitor(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
     return steps[order], returns[order]
 
 
+def not_a_run(run_dir: str, missing: str) -> RunDirError:
+    """The error for a folder that is not a run's (no ``missing`` file), naming the runs one or two levels below it."""
+    found = [glob.glob(os.path.join(glob.escape(run_dir), depth, "config.json")) for depth in ("*", "*/*")]
+    below = sorted(os.path.dirname(path) for paths in found for path in paths)
+    what = f"{run_dir} is not an a2cer.py run folder (no {missing})"
+    if not below:
+        return RunDirError(f"{what}: give the folder of a run (its --logdir)")
+    return RunDirError(f"{what}; the runs in it: {' '.join(below[:4])}{' ...' if len(below) > 4 else ''}")
+
+
 def read_config(run_dir: str) -> dict:
     """The ``config`` block of a run's config.json."""
     path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        raise not_a_run(run_dir, "config.json")
     try:
         with open(path) as f:
             return json.load(f)["config"]

@@ -23,6 +23,7 @@ import glob
 import json
 import math
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -517,7 +518,9 @@ def finish(config, run, episodes: int, recent: deque, progress: cli.ProgressLine
         print(f"outputs in {config.logdir}; plot them with: {cli.command(plots.__file__, logdir)}")
         if signal_name:
             a2cer_py = os.path.join(os.path.dirname(plots.__file__), "a2cer.py")
-            print(f"continue with: {cli.command(a2cer_py, '--resume', logdir)}")
+            threads = [f"{k}={shlex.quote(v)} " for k, v in sorted(os.environ.items()) if k.endswith("_NUM_THREADS")]
+            same = "".join(t for t in threads if not t.endswith("=1 "))  # a2cer.py's own is 1: the seeds repeat
+            print(f"continue with: {same}{cli.command(a2cer_py, '--resume', logdir)}")
     return summary
 
 

@@ -357,7 +357,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error("give --env, --setting (one or more) and --total-steps, or --table2")
     existing = next(p for p in (args.out, *parents(args.out)) if os.path.lexists(p))  # the folder or its nearest
     if not os.path.isdir(existing):
-        parser.error(f"--out {args.out}: {existing} is a file, not a folder: choose another --out")
+        parser.error(f"--out {args.out}: {existing} is not a folder: choose another --out")
     if not args.summary and not os.access(existing, os.W_OK | os.X_OK):  # a look at a sweep only reads it
         parser.error(f"--out {args.out}: cannot write to {existing}")
     for text in [*(args.setting or []), args.flags]:

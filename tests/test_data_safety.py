@@ -257,7 +257,8 @@ def test_a_held_folder_is_refused_whatever_its_lock_file_reads(tmp_path):
 def test_closing_the_terminal_checkpoints_and_says_how_to_go_on_even_quiet(tmp_path):
     logdir = tmp_path / "run"
     cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), "--logdir", str(logdir), "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    two_threads = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}  # the resume must run with them too (Seeds repeat)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=two_threads)
     deadline = time.time() + 60
     while not (logdir / "monitor.csv").exists() and time.time() < deadline:
         time.sleep(0.1)
@@ -265,7 +266,9 @@ def test_closing_the_terminal_checkpoints_and_says_how_to_go_on_even_quiet(tmp_p
     proc.send_signal(1)  # SIGHUP
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 128 + 1
-    assert "stopped by SIGHUP" in out and "a2cer.py --resume" in out
+    assert (
+        "stopped by SIGHUP" in out and "\ncontinue with: OPENBLAS_NUM_THREADS=2 " in out and "a2cer.py --resume" in out
+    )
     assert json.loads((logdir / "summary.json").read_text())["signal"] == "SIGHUP"
     assert (logdir / "model.npz").exists() and not (logdir / "LOCK").exists()
 
@@ -368,7 +371,7 @@ def test_a_lock_that_is_a_link_is_refused_and_its_target_kept(run_folder, tmp_pa
     target = run_folder / "model.npz" if kind != "dangling symlink" else tmp_path / "nowhere"
     before = target.read_bytes() if target.exists() else None
     (os.link if kind == "hard link" else os.symlink)(target, run_folder / "LOCK")
-    assert_one_line_error(cli("--resume", str(run_folder), "--total-steps", "480"), "is not a run's LOCK")
+    assert_one_line_error(cli("--resume", str(run_folder), "--total-steps", "480"), "is not a run's lock")
     assert (target.read_bytes() if target.exists() else None) == before
 
 
@@ -547,9 +550,8 @@ def test_more_bad_input_is_one_line(run_folder, tmp_path, command, message):
     out = subprocess.run([sys.executable, os.path.join(ROOT, command[0]), *args], capture_output=True, text=True)
     assert out.returncode == 2, (out.returncode, out.stderr)
     assert message in out.stderr and "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
-    assert (
-        out.stdout == "" and not (tmp_path / "sweep").exists()
-    )  # nothing done (bench.py: no env timed) and sorted(os.listdir(tmp_path)) == ["folder.gif", "home"]
+    assert out.stdout == ""  # nothing done (bench.py: no env timed)
+    assert not (tmp_path / "sweep").exists() and sorted(os.listdir(tmp_path)) == ["folder.gif", "home"]
 
 
 def test_too_many_envs_for_the_memory_is_one_line_and_writes_nothing(tmp_path):
@@ -715,22 +717,23 @@ def test_overwrite_of_a_folder_holding_another_runs_checkpoint_is_refused_but_a_
     assert out.returncode == 0, out.stderr
 
 
+def claim_config(tmp_path, logdir, save=""):
+    return a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / logdir), save=save, quiet=True))
+
+
 def test_a_save_outside_the_folder_is_held_by_its_run_against_a_second(tmp_path):
     # Two runs started at once with one outside --save both passed the checks (the file did not exist yet) and
     # wrote over each other's checkpoint; so could a run whose folder holds it.
-    def config(logdir, save=""):
-        return a2cer.resolve(a2cer.preset_config("CartPole-v1", logdir=str(tmp_path / logdir), save=save, quiet=True))
-
     shared = str(tmp_path / "f" / "model.npz")
     (tmp_path / "f").mkdir()
-    with lock.claim(config("a", shared)):
+    with lock.claim(claim_config(tmp_path, "a", shared)):
         assert lock.is_locked(shared + ".lock")
-        for second in (config("b", shared), config("f")):  # the same --save, and the folder it is in
+        for second in (claim_config(tmp_path, "b", shared), claim_config(tmp_path, "f")):  # the --save, its folder
             with pytest.raises(a2cer.InputError, match=f"--save {shared} is in use by process {os.getpid()}, a run"):
                 with lock.claim(second):
                     pass
     assert sorted(os.listdir(tmp_path / "f")) == []  # the lock is gone with its run
-    with lock.claim(config("b", shared)):
+    with lock.claim(claim_config(tmp_path, "b", shared)):
         pass
 
 
@@ -809,3 +812,36 @@ def test_a_resume_from_a_checkpoint_without_its_rng_or_counters_is_one_line(run_
     out = cli("--resume", str(run_folder), "--total-steps", "800")
     assert_one_line_error(out, "has no readable RNG state and step counters")
     assert files_of(run_folder) == before
+
+
+def test_of_two_runs_racing_for_one_checkpoint_one_sees_the_other(tmp_path, monkeypatch):
+    # G (--save F/model.npz) checked F's LOCK before it took the checkpoint's lock: a run into F between the two
+    # passed its checks too, and G wrote over F's checkpoint.
+    (tmp_path / "f").mkdir()
+    into_f, g = claim_config(tmp_path, "f"), claim_config(tmp_path, "g", str(tmp_path / "f" / "model.npz"))
+    real, started = lock.check_save_owner, []
+
+    def check_save_owner(config, outside):
+        if config.logdir == g.logdir:  # G between taking its locks and checking F's: the run into F starts now
+            with pytest.raises(a2cer.InputError, match=f"--save {g.save} is in use by process {os.getpid()}"):
+                with lock.claim(into_f):
+                    pass
+            started.append(into_f.logdir)
+        return real(config, outside)
+
+    monkeypatch.setattr(lock, "check_save_owner", check_save_owner)
+    with lock.claim(g):
+        pass
+    assert started == [into_f.logdir]
+
+
+def test_a_file_where_a_checkpoints_lock_goes_is_kept_and_a_save_named_like_a_lock_refused(tmp_path):
+    # Any plain file X.lock beside an outside --save X was truncated, given a pid and removed, the run refused or not.
+    (tmp_path / "shared").mkdir()
+    notes = tmp_path / "shared" / "new.npz.lock"
+    notes.write_text("notes\n")
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "z"), "--save", str(tmp_path / "shared" / "new.npz"))
+    assert_one_line_error(out, f"{notes} is not a run's lock")
+    assert notes.read_text() == "notes\n" and not (tmp_path / "z").exists()
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "z"), "--save", str(notes) + "2.lock")
+    assert_one_line_error(out, "is one of the run's own files or a lock's: name another")

@@ -86,8 +86,14 @@ def test_ties_keep_the_file_order(tmp_path):
 
 
 def test_missing_and_malformed_runs_name_the_folder(tmp_path):
-    with pytest.raises(plots.RunDirError, match=re.escape(str(tmp_path / "nothing")) + ": no monitor.csv"):
+    with pytest.raises(plots.RunDirError, match=re.escape(str(tmp_path / "nothing")) + " is not an a2cer.py run"):
         plots.read_monitor(str(tmp_path / "nothing"))
+    sweep = tmp_path / "sweep"  # a sweep's --out: its runs are named, two levels down
+    for seed in (1, 2):
+        fake_run(sweep / "CartPole-v1" / f"buffer_0__seed{seed}", [(5, 5, 0, 0, 16)])
+    runs_below = f"{sweep}/CartPole-v1/buffer_0__seed1 {sweep}/CartPole-v1/buffer_0__seed2"
+    with pytest.raises(plots.RunDirError, match=re.escape(f"(no config.json); the runs in it: {runs_below}")):
+        plots.read_config(str(sweep))
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "monitor.csv").write_text("r,l\n1,2\n")
@@ -463,13 +469,14 @@ def test_sweep_on_ray_gives_the_local_layout_and_numbers(tmp_path, capsys, monke
     rc, _ = run_sweep(tmp_path / "local", capsys)
     assert rc == 0
     ray_tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
+    before = set(os.listdir("/tmp/ray")) if os.path.isdir("/tmp/ray") else set()  # another Ray user's sessions
     monkeypatch.setenv("RAY_TMPDIR", ray_tmp)  # Ray's session folders go here, not into /tmp/ray
     try:
         rc, _ = run_sweep(tmp_path / "ray", capsys, "--ray", "local")
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert rc == 0
-    assert not os.path.exists("/tmp/ray") or os.listdir("/tmp/ray") == []
+    assert (set(os.listdir("/tmp/ray")) if os.path.isdir("/tmp/ray") else set()) <= before  # none of this sweep's
     assert layout(tmp_path / "local") == layout(tmp_path / "ray")
     for run in ("buffer_0__seed1", "buffer_2_sample_1__seed1"):
         for root in ("local", "ray"):
@@ -517,7 +524,7 @@ def test_a_sweep_refuses_a_bad_setting_before_any_run_starts(tmp_path, setting, 
         (["--seeds", "2", "2"], "two runs of the sweep would share {out}/CartPole-v1/buffer_0__seed2: give each seed"),
         (
             ["--out", "{file}/sub"],
-            "--out {file}/sub: {file} is a file, not a folder: choose another --out (see --help)",
+            "--out {file}/sub: {file} is not a folder: choose another --out (see --help)",
         ),
     ],
 )

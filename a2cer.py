@@ -15,8 +15,8 @@ one network (``nets.py``), so "synchronize thread-specific parameters" is implic
 4. the policy and value gradients of Algorithm 1 (with A2C's entropy bonus and clipping), averaged over the
    minibatch's steps, one RMSProp step ("Replay the mini-batch and update the network") -> ``learn``
 
-``train`` is the loop around them (``train(preset_config("CartPole-v1", total_steps=20_000))`` from Python).
-Beside it: run files, checkpoints (``runs.py``); presets, checks, ``--help``, the start and end lines (``cli.py``).
+``train`` is the loop around them (``train(preset_config("CartPole-v1", total_steps=20_000, logdir="runs/py"))``).
+Beside it: ``runs.py`` run files, checkpoints; ``lock.py`` the folder's claim; ``cli.py`` presets, checks, --help.
 """
 
 from __future__ import annotations

@@ -111,7 +111,8 @@ def check_save_owner(config, outside: bool) -> None:
             owner = runs.checkpoint_owner(runs.read_checkpoint_config(config.save))
     # In the run's folder a checkpoint is its own, wherever the folder has moved, but for another run's --save
     if owner and os.path.realpath(owner) != os.path.realpath(config.logdir) and (outside or saves_to(owner, config)):
-        raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another --save")
+        other = "--save" if outside else "--logdir"  # inside: the folder's default checkpoint, most likely
+        raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another {other}")
 
 
 def saves_to(logdir: str, config) -> bool:

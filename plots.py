@@ -87,6 +87,8 @@ def not_a_run(run_dir: str, missing: str) -> RunDirError:
     """The error for a folder that is not a run's (no ``missing`` file), naming the runs one or two levels below it."""
     found = [glob.glob(os.path.join(glob.escape(run_dir), depth, "config.json")) for depth in ("*", "*/*")]
     below = sorted(os.path.dirname(path) for paths in found for path in paths)
+    if not os.path.isdir(run_dir):
+        return RunDirError(f"{run_dir}: no such folder: give the folder of a run (its --logdir)")
     what = f"{run_dir} is not an a2cer.py run folder (no {missing})"
     if not below:
         return RunDirError(f"{what}: give the folder of a run (its --logdir)")
@@ -453,7 +455,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None:  # beside the runs, never in the current folder
         folder = args.table2 or os.path.commonpath([os.path.abspath(r) for r in args.runs])
         args.out = os.path.join(os.path.relpath(folder), "table2.png" if args.table2 else "curves.png")
-    if not args.at and (why := unwritable(args.out)) is not None:  # before a figure is drawn
+    folder_there = os.path.isdir(os.path.dirname(os.path.abspath(args.out)))  # else: a run folder not found, below
+    if not args.at and folder_there and (why := unwritable(args.out)) is not None:  # before a figure is drawn
         parser.error(f"cannot write {args.out} ({why}): give -o a file in another folder")
     try:
         if args.at:

@@ -537,6 +537,7 @@ def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):
         (["plots.py", "RUN", "-o", "curves.csv"], "give a .png, .pdf, .svg or .jpg file"),
         (["plots.py", "RUN", "-o", "NOFOLDER/curves.png"], "its folder does not exist"),
         (["plots.py", "RUN", "-o", "/proc/curves.png"], "cannot write /proc/curves.png"),  # found after drawing
+        (["plots.py", "NORUN"], "none/run: no such folder"),  # not "cannot write none/run/curves.png"
         (["bench.py", "--nenvs", "0"], "--nenvs must be above 0"),  # ZeroDivisionError
         (["bench.py", "--repeats", "0"], "--repeats must be above 0"),  # IndexError
         (["bench.py", "--env", "CartPole-v1", "Foo-v1", "--json"], "unknown environment id 'Foo-v1'"),  # timed CartPole
@@ -545,7 +546,7 @@ def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):
 def test_more_bad_input_is_one_line(run_folder, tmp_path, command, message):
     (tmp_path / "folder.gif").mkdir()
     names = {"MODEL": run_folder / "model.npz", "FOLDER": tmp_path / "folder.gif", "OUT": tmp_path / "sweep"}
-    names.update(RUN=run_folder, NOFOLDER=tmp_path / "none")
+    names.update(RUN=run_folder, NOFOLDER=tmp_path / "none", NORUN=tmp_path / "none" / "run")
     args = [str(names.get(a, a)) if a in names else a for a in command[1:]]
     out = subprocess.run([sys.executable, os.path.join(ROOT, command[0]), *args], capture_output=True, text=True)
     assert out.returncode == 2, (out.returncode, out.stderr)
@@ -705,9 +706,8 @@ def test_overwrite_of_a_folder_holding_another_runs_checkpoint_is_refused_but_a_
     run_from(tmp_path, "a", "f2/model.npz")
     theirs = files_of(tmp_path / "f2")
     out = cli("--total-steps", "400", "--logdir", str(tmp_path / "f2"), "--overwrite")
-    assert_one_line_error(
-        out, f"--save {tmp_path / 'f2' / 'model.npz'} is the checkpoint of the run in {tmp_path / 'a'}"
-    )
+    message = f"--save {tmp_path / 'f2' / 'model.npz'} is the checkpoint of the run in {tmp_path / 'a'}"
+    assert_one_line_error(out, message + ": choose another --logdir")  # the folder's own checkpoint: no --save given
     assert files_of(tmp_path / "f2") == theirs
     out = cli("--resume", str(tmp_path / "a"), "--total-steps", "800", "--quiet")
     assert out.returncode == 0, out.stderr

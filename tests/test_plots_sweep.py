@@ -86,8 +86,11 @@ def test_ties_keep_the_file_order(tmp_path):
 
 
 def test_missing_and_malformed_runs_name_the_folder(tmp_path):
-    with pytest.raises(plots.RunDirError, match=re.escape(str(tmp_path / "nothing")) + " is not an a2cer.py run"):
+    with pytest.raises(plots.RunDirError, match=re.escape(str(tmp_path / "nothing")) + ": no such folder"):
         plots.read_monitor(str(tmp_path / "nothing"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(plots.RunDirError, match=re.escape(str(tmp_path / "empty")) + " is not an a2cer.py run"):
+        plots.read_monitor(str(tmp_path / "empty"))
     sweep = tmp_path / "sweep"  # a sweep's --out: its runs are named, two levels down
     for seed in (1, 2):
         fake_run(sweep / "CartPole-v1" / f"buffer_0__seed{seed}", [(5, 5, 0, 0, 16)])

@@ -43,7 +43,7 @@ def claim(config):
         except OSError as e:
             raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
         check_save_name(config, lock_path)
-        save_lock, outside = f"{config.save}.lock", saves_outside(config)
+        save_lock, outside = f"{config.save}.lock", not runs.in_run_folder(config.save, config)
         if outside:  # taken before check_save_owner: of two runs that race for one checkpoint, one sees the other
             try:
                 hold(save_lock, f"--save {config.save}", held)
@@ -93,11 +93,6 @@ def check_save_name(config, lock_path: str) -> None:
         raise InputError(
             f"--save {config.save} is one of the run's own files or a lock's: name another, e.g. model.npz"
         )
-
-
-def saves_outside(config) -> bool:
-    """Whether --save is outside the run's folder."""
-    return os.path.realpath(os.path.dirname(os.path.abspath(config.save))) != os.path.realpath(config.logdir)
 
 
 def check_save_owner(config, outside: bool) -> None:

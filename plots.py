@@ -85,10 +85,10 @@ def read_monitor(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
 
 def not_a_run(run_dir: str, missing: str) -> RunDirError:
     """The error for a folder that is not a run's (no ``missing`` file), naming the runs one or two levels below it."""
-    found = [glob.glob(os.path.join(glob.escape(run_dir), depth, "config.json")) for depth in ("*", "*/*")]
-    below = sorted(os.path.dirname(path) for paths in found for path in paths)
     if not os.path.isdir(run_dir):
         return RunDirError(f"{run_dir}: no such folder: give the folder of a run (its --logdir)")
+    found = [glob.glob(os.path.join(glob.escape(run_dir), depth, "config.json")) for depth in ("*", "*/*")]
+    below = sorted(os.path.dirname(path) for paths in found for path in paths)
     what = f"{run_dir} is not an a2cer.py run folder (no {missing})"
     if not below:
         return RunDirError(f"{what}: give the folder of a run (its --logdir)")

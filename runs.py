@@ -247,12 +247,17 @@ def output_paths(config) -> list[str]:
     return [*(os.path.join(config.logdir, f) for f in OUTPUTS), config.save]
 
 
+def in_run_folder(path: str, config) -> bool:
+    """Whether the file ``path`` is in the run's folder (``config.logdir``), through links too."""
+    return os.path.realpath(os.path.dirname(os.path.abspath(path))) == os.path.realpath(config.logdir)
+
+
 def remove_stale_temporaries(config) -> None:
     """Remove the temporary files (``<output>.tmp<pid>``) that a part of this run killed while writing an output
     left in its folder (a checkpoint's is as large as the checkpoint), if their process is gone. Outside the
     folder (a --save elsewhere) nothing is removed: a file there may be someone else's."""
     for path in output_paths(config):
-        if os.path.realpath(os.path.dirname(os.path.abspath(path))) != os.path.realpath(config.logdir):
+        if not in_run_folder(path, config):
             continue
         for tmp in glob.glob(glob.escape(path) + ".tmp*"):
             pid = tmp[len(path) + len(".tmp") :]
@@ -518,8 +523,8 @@ def finish(config, run, episodes: int, recent: deque, progress: cli.ProgressLine
         print(f"outputs in {config.logdir}; plot them with: {cli.command(plots.__file__, logdir)}")
         if signal_name:
             a2cer_py = os.path.join(os.path.dirname(plots.__file__), "a2cer.py")
-            threads = [f"{k}={shlex.quote(v)} " for k, v in sorted(os.environ.items()) if k.endswith("_NUM_THREADS")]
-            same = "".join(t for t in threads if not t.endswith("=1 "))  # a2cer.py's own is 1: the seeds repeat
+            threads = sorted((k, v) for k, v in os.environ.items() if k.endswith("_NUM_THREADS") and v != "1")
+            same = "".join(f"{k}={shlex.quote(v)} " for k, v in threads)  # a2cer.py sets 1: the seeds repeat with them
             print(f"continue with: {same}{cli.command(a2cer_py, '--resume', logdir)}")
     return summary
 

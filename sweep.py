@@ -355,7 +355,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.envs = args.envs or list(plots.TABLE2_ENVS)
     elif not (args.envs and args.setting and args.total_steps):
         parser.error("give --env, --setting (one or more) and --total-steps, or --table2")
-    existing = next(p for p in (args.out, *parents(args.out)) if os.path.lexists(p))  # the folder or its nearest
+    existing = args.out  # the folder, or the nearest above it that exists
+    while not os.path.lexists(existing):
+        existing = os.path.dirname(os.path.abspath(existing))
     if not os.path.isdir(existing):
         parser.error(f"--out {args.out}: {existing} is not a folder: choose another --out")
     if not args.summary and not os.access(existing, os.W_OK | os.X_OK):  # a look at a sweep only reads it
@@ -366,15 +368,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         except ValueError as e:  # an unclosed quote
             parser.error(f"cannot split {text!r} into a2cer.py flags ({e})")
     return args
-
-
-def parents(path: str) -> list[str]:
-    """The folders above ``path``, nearest first, to the root."""
-    path, above = os.path.abspath(path), []
-    while (up := os.path.dirname(path)) != path:
-        above.append(up)
-        path = up
-    return above
 
 
 def threshold(args: argparse.Namespace) -> Callable[[str], float | None]:

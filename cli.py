@@ -118,8 +118,10 @@ PAPER = {
 def preset_settings(env: str, preset: str) -> dict:
     """The settings of ``--preset`` for ``env``: "env" (PRESETS), "paper" (PAPER), "none" (no settings).
 
-    >>> preset_settings("PongNoFrameskip-v4", "paper")["hidden"], preset_settings("Hopper-v5", "none")
-    ((512,), {})
+    >>> preset_settings("Hopper-v5", "paper")["arch"], preset_settings("Hopper-v5", "env")["norm_obs"]
+    ('shared', True)
+    >>> preset_settings("Hopper-v5", "none")
+    {}
     """
     if preset == "paper" and not is_atari(env):
         return PAPER

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_atari import needs_ale
 from test_reliability import cli as run_cli  # running a2cer.py as a user does
 
 import a2cer
@@ -550,7 +551,9 @@ def test_every_config_field_has_help():
         assert flag in help_text
 
 
-@pytest.mark.parametrize("env", sorted(cli.PRESETS))
+@pytest.mark.parametrize(
+    "env", [pytest.param(e, marks=needs_ale) if "NoFrameskip" in e else e for e in sorted(cli.PRESETS)]
+)
 def test_each_paper_env_resolves_to_its_preset(env):
     config = a2cer.resolve(a2cer.preset_config(env))
     for key, value in EXPECTED_PRESETS[env].items():  # typed from each preset's source, not read from cli.py
@@ -621,6 +624,7 @@ def test_a_config_made_without_its_preset_records_none(tmp_path):
     assert doc["preset"] == {} and summary["steps"] == 400  # Config(...) alone applies no preset
 
 
+@needs_ale
 def test_preset_paper_on_atari_keeps_the_cnn_and_fire():
     config = a2cer.preset_config("BreakoutNoFrameskip-v4", preset="paper")
     assert (config.hidden, config.arch, config.lr_schedule, config.fire_reset) == ((512,), "shared", "linear", True)

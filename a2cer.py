@@ -9,14 +9,14 @@ one network (``nets.py``), so "synchronize thread-specific parameters" is implic
 1. every thread acts for ``t_max`` (``--nsteps``) steps, in lock-step: a trajectory may run on into the
    next episode, where Algorithm 1 stops at the terminal (the done flags cut R) -> ``collect``
 2. R <- V(s_t) (0 at a terminal), R <- r_i + gamma R backwards, before step 3:
-   the buffer stores each trajectory with its returns (Sec. III-B)            -> ``nstep_returns``
-3. "Add the trajectory into replay buffer"; the latest trajectory plus
-   ``--sample`` past ones per thread form the minibatch (Sec. III-B)          -> ``minibatch``, ``replay.py``
+   the buffer stores each trajectory with its returns (Sec. III-B)  -> ``nstep_returns``, end of ``collect``
+3. the latest trajectory plus ``--sample`` past ones per thread form the minibatch (Sec. III-B); then
+   "Add the trajectory into replay buffer"                     -> ``minibatch``, ``update_once``, ``replay.py``
 4. the policy and value gradients of Algorithm 1 (with A2C's entropy bonus and clipping), averaged over the
    minibatch's steps, one RMSProp step ("Replay the mini-batch and update the network") -> ``learn``
 
 ``train`` is the loop around them (``train(preset_config("CartPole-v1", total_steps=20_000, logdir="runs/py"))``).
-Beside it: ``runs.py`` run files, checkpoints; ``lock.py`` the folder's claim; ``cli.py`` presets, checks, --help.
+Beside it: ``runs.py`` run files, checkpoints; ``lock.py`` the run folder's lock; ``cli.py`` presets, checks, --help.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ class Config:
     max_grad_norm: float = 0.5
     """Global gradient-norm clipping limit."""
     seed: int = 1
-    """Seeds the network, actions, replay, envs (member i: seed + i, CartPole one generator: seed; resume + update)."""
+    """Seeds the network, actions, replay; env i: seed + i (CartPole's vector env: seed); resumed: + updates done."""
     buffer: int = 0
     """Replay buffer size: past trajectories kept per thread (Sec. III-B). 0 is the A2C baseline."""
     sample: int = 0
@@ -80,7 +80,7 @@ class Config:
     temperature: float = 1.0
     """Softmax temperature of prioritised sampling; large values approach uniform sampling."""
     correction: Literal["none", "vtrace", "recompute"] = "none"
-    """Targets of replayed data: none (stored, the paper), vtrace (IMPALA), recompute (today's critic bootstraps)."""
+    """Targets of replayed data: none (stored, the paper), vtrace (IMPALA), recompute (the current V bootstraps)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes of each trunk; for Atari, the dense layers after the convolutions."""
     arch: Literal["shared", "separate"] = "separate"
@@ -94,7 +94,7 @@ class Config:
     lr: float = 7e-4
     """RMSProp learning rate."""
     lr_schedule: Literal["constant", "linear"] = "constant"
-    """constant, or linear decay from --lr to 0 over --total-steps (as Stable-Baselines3's lin_ schedules)."""
+    """constant, or linear decay from --lr toward 0 over --total-steps (as RL Zoo's lin_<lr> schedules)."""
     lr_decay_start: int = 0
     """Env step where the linear decay starts (constant --lr before; past --total-steps: constant)."""
     rms_alpha: float = 0.99
@@ -149,8 +149,8 @@ def resolve(config: Config) -> Config:
     return dataclasses.replace(config, logdir=logdir, save=save, norm_obs=norm_obs, workers=workers)
 
 
-# ----------------------------------------------------------------------------------------------
-# Returns and V-trace targets. Shapes (..., T) with values (..., T + 1): V(s_0) ... V(s_T).
+# --- Returns and V-trace targets. Shapes (..., T) with values (..., T + 1): V(s_0) ... V(s_T), where T is t_max
+# (Algorithm 1's global counter T is ``Run.step``).
 
 
 def nstep_returns(
@@ -207,8 +207,7 @@ def vtrace(
     return vs, rewards + gamma * vs_next - values[..., :-1], rho
 
 
-# ----------------------------------------------------------------------------------------------
-# Algorithm 1: acting, the minibatch, the update.
+# --- Algorithm 1: acting, the minibatch, the update. ------------------------------------------------
 
 
 def collect(
@@ -254,15 +253,12 @@ def collect(
 def minibatch(seg: Trajectories, replay: ReplayBuffer | None, rng: np.random.Generator, config: Config) -> Trajectories:
     """Sec. III-B: the latest trajectory of every thread (always, first) plus k = min(--sample, stored) past ones.
 
-    The past ones are drawn per thread before the latest is added, so they are distinct from it. -> (N, 1 + k, T, ...).
+    ``update_once`` adds the latest to the buffer after this draw, so the past ones are distinct from it.
+    -> (N, 1 + k, T, ...).
     """
-    if replay is None:  # --buffer 0: the A2C baseline, on-policy
+    if replay is None or not replay.size:  # --buffer 0: the A2C baseline, on-policy (or nothing stored yet)
         return seg
-    batch = seg
-    if replay.size:
-        batch = seg.concat(replay.sample(config.sample, rng, config.prioritized, config.temperature))
-    replay.add(seg)  # Algorithm 1: "Add the trajectory into replay buffer"
-    return batch
+    return seg.concat(replay.sample(config.sample, rng, config.prioritized, config.temperature))
 
 
 def learning_rate(config: Config, update: int, n_updates: int) -> float:
@@ -279,34 +275,37 @@ def learning_rate(config: Config, update: int, n_updates: int) -> float:
     return config.lr * (1.0 - (update - 1 - start) / (n_updates - start))
 
 
+def targets(model: nets.ActorCritic, envs: Envs, obs: np.ndarray, batch: Trajectories, config: Config) -> tuple:
+    """The loss's targets for ``--correction``: the stored returns (none, the paper's); V-trace targets, advantages
+    and importance weights from the current network (vtrace); or ``nstep_returns`` recomputed from the stored rewards
+    with the current critic (recompute: a stale bootstrap refreshed, the behaviour policy's actions kept, no weights).
+    obs: (N, M, T + 1, *obs_shape) normalised. -> (returns, advantages or None, weights or None), each (N, M, T)."""
+    ends = (batch.terminated, batch.truncated)  # (N, M, T) each: where the recursions are cut
+    if config.correction == "none":
+        return batch.returns, None, None
+    if config.correction == "recompute":
+        values = model.value(obs.reshape(-1, *envs.obs_shape)).reshape(obs.shape[:3])  # (N, M, T + 1): V now
+        return nstep_returns(batch.rewards, values, *ends, config.gamma, config.gae_lambda), None, None
+    # vtrace: a forward pass over every row (s_T too); sharing the loss's was 5% faster but rounds rows otherwise.
+    n, m, t = batch.rewards.shape
+    head, values = model.forward(obs.reshape(-1, *envs.obs_shape))  # (N M (T + 1), A), (N M (T + 1),)
+    head = head.reshape(n, m, t + 1, -1)[:, :, :-1].reshape(n * m * t, -1)  # (N M T, A): s_T dropped
+    logp = model.dist(head).log_prob(batch.actions.reshape(n * m * t, *batch.actions.shape[3:]))  # (N M T,)
+    log_ratio = logp.reshape(n, m, t) - batch.logp  # (N, M, T): log pi - log mu; values: (N, M, T + 1) below
+    return vtrace(batch.rewards, values.reshape(n, m, t + 1), *ends, log_ratio, config.gamma, config.gae_lambda)
+
+
 def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Trajectories, config: Config,
           passes: list | tuple = ()) -> dict:  # fmt: skip
-    """The gradients of Algorithm 1 over the whole minibatch and one RMSProp step with clipping.
-
-    Targets: the stored returns (``--correction none``, as the paper); V-trace targets and importance weights
-    from the current network (``vtrace``); or the returns of ``nstep_returns`` recomputed from the stored
-    rewards with the current critic, no weights (``recompute``: a stale bootstrap
-    refreshed, the behaviour policy's actions kept). Autoreset steps are left out. A batch of the latest trajectory
-    alone (A2C) takes collect's ``passes`` for the loss's forward pass (the same parameters, the same states),
-    unless an autoreset row is left out: that batch has another size, whose products round otherwise.
+    """The gradients of Algorithm 1 over the minibatch's valid steps (autoreset steps left out), with the targets
+    of ``targets``, and one RMSProp step with clipping. With a shared trunk and a batch of the latest trajectory
+    alone (A2C), the loss reuses collect's forward ``passes`` (the same parameters, the same states) instead of
+    running its own; a batch with an autoreset step has fewer rows, whose products would round otherwise.
     """
-    obs = envs.normalize_obs(batch.obs)  # (N, M, T + 1, *obs_shape)
-    returns, advantages, weights = batch.returns, None, None
-    if config.correction == "vtrace":
-        # A second forward pass, over every row (s_T too); the loss runs its own over the valid rows (one shared
-        # pass was 5% faster but rounds rows differently, so it would not repeat recorded runs bit for bit).
-        n, m, t = batch.rewards.shape
-        head, values = model.forward(obs.reshape(-1, *envs.obs_shape))  # (N M (T + 1), A), (N M (T + 1),)
-        head = head.reshape(n, m, t + 1, -1)[:, :, :-1].reshape(n * m * t, -1)  # (N M T, A): s_T dropped
-        logp = model.dist(head).log_prob(batch.actions.reshape(n * m * t, *batch.actions.shape[3:]))  # (N M T,)
-        log_ratio = logp.reshape(n, m, t) - batch.logp  # (N, M, T): log pi - log mu
-        values, done = values.reshape(n, m, t + 1), (batch.terminated, batch.truncated)  # (N, M, T + 1)
-        returns, advantages, weights = vtrace(batch.rewards, values, *done, log_ratio, config.gamma, config.gae_lambda)
-    elif config.correction == "recompute":
-        values = model.value(obs.reshape(-1, *envs.obs_shape)).reshape(obs.shape[:3])  # (N, M, T + 1): V today
-        done = (batch.terminated, batch.truncated)
-        returns = nstep_returns(batch.rewards, values, *done, config.gamma, config.gae_lambda)
-    valid = batch.valid
+    obs, valid = envs.normalize_obs(batch.obs), batch.valid  # (N, M, T + 1, *obs_shape), (N, M, T)
+    if not valid.any():  # --nsteps 1, every thread on an autoreset step: nothing to learn from, no update
+        return dict.fromkeys([*(f.name for f in dataclasses.fields(nets.LossInfo)), "grad_norm"], math.nan)
+    returns, advantages, weights = targets(model, envs, obs, batch, config)  # (N, M, T), or None
     reused = model.join_passes(passes) if passes and valid.shape[1] == 1 and valid.all() else None  # (B, A), (B,)
     info = nets.a2c_loss(
         model, obs[:, :, :-1][valid], batch.actions[valid], returns[valid], outputs=reused,  # (B, ...): B valid steps
@@ -341,8 +340,7 @@ def make_optimizer(model: nets.ActorCritic, config: Config) -> nets.RMSProp:
     return nets.RMSProp({"all": model.flat_params}, config.lr, config.rms_alpha, config.rms_eps, config.rms_tf_like)
 
 
-# ----------------------------------------------------------------------------------------------
-# The loop around Algorithm 1, and the command line.
+# --- The loop around Algorithm 1, and the command line. ---------------------------------------------
 
 
 PHASES = ("acting", "env stepping", "replay sampling", "learning")  # where update_once spends its time
@@ -404,14 +402,16 @@ def update_once(run: Run) -> tuple[list[tuple[float, int, int, int]], dict]:
     run.update += 1
     # Algorithm 1: "Reset gradient", "Synchronize thread-specific parameters": one shared network, gradients afresh
     t0, env_before = time.perf_counter(), run.envs.step_seconds
-    run.obs, episodes, passes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)
+    run.obs, episodes, passes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)  # + returns
     run.step += config.nenvs * config.nsteps
     t1 = time.perf_counter()
     batch = minibatch(run.seg, run.replay, run.rng, config)
+    if run.replay is not None:
+        run.replay.add(run.seg)  # Algorithm 1: "Add the trajectory into replay buffer" (after the draw: distinct)
     t2 = time.perf_counter()
     run.opt.lr = learning_rate(config, run.update, run.n_updates)
     stats = learn(run.model, run.opt, run.envs, batch, config, passes)  # "Replay the mini-batch and update the network"
-    run.envs.update_obs_stats(run.seg.obs[:, 0, :-1])  # (N, T, *obs_shape); after learn: it normalised as acting did
+    run.envs.update_obs_stats(run.seg.obs[:, 0, :-1])  # (N, T, *obs_shape); after learn, which normalised as acting
     t3 = time.perf_counter()
     env_seconds = run.envs.step_seconds - env_before
     for phase, seconds in zip(PHASES, (t1 - t0 - env_seconds, env_seconds, t2 - t1, t3 - t2), strict=True):
@@ -450,7 +450,7 @@ def train(config: Config) -> dict:
                 where = f"training diverged at update {run.update} (step {run.step:,})"
                 raise FloatingPointError(f"{where}: {e}; {runs.last_checkpoint(config.save)}") from None
             log.episodes(episodes)
-            recent.extend(e[0] for e in episodes)
+            recent.extend(e[0] for e in episodes)  # e: (return, length, thread, step at its end)
             last = run.update == run.n_updates
             if run.update % config.log_interval == 0 or last:
                 log.row(runs.progress_row(run.step, run.update, progress, recent, stats))

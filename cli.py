@@ -87,11 +87,12 @@ PRESETS: dict[str, dict] = {
     "BeamRiderNoFrameskip-v4": {**ATARI_A2C, "fire_reset": True},
 }
 
-# OpenAI baselines' a2c.learn() defaults, which the paper used for the baseline and for replay alike
-# (Sec. IV-A, IV-B): 16 envs x 5 steps; RMSProp lr 7e-4 decayed linearly to 0 over the run, alpha 0.99,
-# eps 1e-5 inside the square root with the accumulator starting at 1 (TensorFlow's); entropy 0.01, value
-# weight 0.5, global clipping 0.5, gamma 0.99, n-step returns; one 64-64 tanh trunk shared by the policy
-# and value heads (for images the Nature CNN and a dense 512, as baselines' Atari A2C); no normalisation.
+# OpenAI baselines' a2c.learn() defaults, our reading of the paper's settings for the baseline and for replay
+# alike (Sec. IV-A, IV-B: "identical to the baseline architecture", built on "OpenAI resource"): 16 envs x 5
+# steps; RMSProp lr 7e-4 decayed linearly to 0 over the run, alpha 0.99, eps 1e-5 inside the square root with
+# the accumulator starting at 1 (TensorFlow's); entropy 0.01, value weight 0.5, global clipping 0.5, gamma 0.99,
+# n-step returns; one 64-64 tanh trunk shared by the policy and value heads (for images the Nature CNN and a
+# dense 512, as baselines' Atari A2C); no normalisation.
 PAPER = {
     "nenvs": 16,
     "nsteps": 5,
@@ -204,7 +205,7 @@ def build_parser(config_cls: type) -> argparse.ArgumentParser:
     epilog = EXAMPLES + "\n\npresets (--preset env, the default, sets them for --env; a flag you give wins):\n"
     epilog += "\n".join(f"  {env:<24} {as_flags(settings)}" for env, settings in PRESETS.items())
     paper = textwrap.fill(as_flags(PAPER), 110, initial_indent="  ", subsequent_indent="  ")
-    epilog += f"\n\n--preset paper (OpenAI baselines' A2C, as the paper ran it):\n{paper}"
+    epilog += f"\n\n--preset paper (OpenAI baselines' A2C defaults: the paper's baseline, as we read it):\n{paper}"
     parser = argparse.ArgumentParser(
         prog="a2cer.py",
         description=textwrap.fill(

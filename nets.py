@@ -62,8 +62,8 @@ class Linear:
         np.add.reduce(dout, axis=0, out=self.grads["b"])  # (n_out,): the sum over the batch, as np.sum
         if not self.input_grad:
             return None
-        if self.params["W"].shape[1] == 1:  # one output (V, a 1-D Gaussian): an outer product; matmul's 3x slower
-            return dout * self.params["W"].T + 0.0  # + 0.0 makes a -0.0 matmul's +0.0: the same bits either way
+        if self.params["W"].shape[1] == 1:  # one output (V, a 1-D Gaussian): dout @ W.T is an outer product,
+            return dout * self.params["W"].T + 0.0  # 3x faster so; + 0.0 turns -0.0 into matmul's +0.0 (same bits)
         return dout @ self.params["W"].T  # (B, n_in)
 
 
@@ -233,8 +233,9 @@ def cnn(
 
 
 def over_actions(op: np.ufunc, x: np.ndarray) -> np.ndarray:
-    """``op.reduce(x, axis=1, keepdims=True)`` (op: np.maximum, np.add) bit for bit, x: (B, K) -> (B, 1): a loop over
-    K < 8 columns, left to right as NumPy adds them, faster than NumPy's reduction (480 x 2: 1 us against 18)."""
+    """The max or sum over the action axis: ``op.reduce(x, axis=1, keepdims=True)`` (op: np.maximum, np.add) bit for
+    bit, x: (B, K) -> (B, 1). For K < 8 a loop over the columns, left to right as NumPy adds them, is faster than
+    NumPy's reduction (480 x 2: 1 us against 18)."""
     if x.shape[1] >= 8:  # NumPy sums blocks of 8 pairwise
         return op.reduce(x, axis=1, keepdims=True)
     out = x[:, :1]
@@ -358,12 +359,12 @@ class ActorCritic:
         self.pi_head = Linear(feat, action_dim, 0.01, rng, dtype)
         self.v_head = Linear(feat, 1, 1.0, rng, dtype)
 
-        layers = {"pi_head": self.pi_head, "v_head": self.v_head}
+        param_layers = {"pi_head": self.pi_head, "v_head": self.v_head}  # by the parameters' name prefix
         trunks = {"trunk": self.pi_trunk} if arch == "shared" else {"pi_trunk": self.pi_trunk, "v_trunk": self.v_trunk}
         self.layers = [*(layer for trunk in trunks.values() for layer in trunk.layers), self.pi_head, self.v_head]
         for name, trunk in trunks.items():
-            layers.update({f"{name}.{i}": layer for i, layer in enumerate(trunk.param_layers)})
-        self.pack(layers, action_dim if action_kind == "continuous" else 0)
+            param_layers.update({f"{name}.{i}": layer for i, layer in enumerate(trunk.param_layers)})
+        self.pack(param_layers, action_dim if action_kind == "continuous" else 0)
         if action_kind == "continuous":
             self.params["log_std"][...] = log_std_init
 
@@ -416,8 +417,9 @@ class ActorCritic:
         return [{k: v for k, v in vars(layer).items() if isinstance(v, np.ndarray)} for layer in self.layers]
 
     def join_passes(self, passes: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
-        """T forward passes over the same N threads as one over their N T rows, thread by thread and step by step
-        ((N, T) order, the learning batch's): sets the caches, -> (head (N T, A), values (N T,)).
+        """Reuse collect's T acting passes as the A2C loss's forward pass (a shared trunk: one CNN pass saved): the
+        passes over the same N threads as one over their N T rows, thread by thread and step by step ((N, T) order,
+        the learning batch's). Sets the caches, -> (head (N T, A), values (N T,)).
 
         passes: (head (N, A), values (N,), ``caches()``) of each step. The same as ``forward`` over those rows,
         without running it: bit for bit where the matrix products round a row alike at batch N and N T (it depends
@@ -491,12 +493,11 @@ def a2c_loss(
         actions = actions.astype(cast, copy=False)
     head, values = model.forward(obs) if outputs is None else outputs
     dist = model.dist(head)
-    if advantages is None:
-        advantages = returns - values
+    err = returns - values  # (B,) R - V(s)
+    advantages = err if advantages is None else advantages  # A2C's advantage: R - V(s)
     w_adv = advantages if weights is None else weights * advantages
     logp = dist.log_prob(actions)
     entropy = dist.entropy()
-    err = returns - values
     policy_loss = -mean(w_adv * logp)
     value_loss = mean(err * err)
     mean_entropy = mean(entropy)

@@ -31,7 +31,7 @@ import numpy as np
 # Column (A) varies the buffer size at a fixed sample size, (B) the sample size at a fixed buffer size,
 # (C) compares prioritised with uniform sampling at that buffer and sample; each panel has the baseline.
 # Each grid holds every size the paper's panels show for its envs (some panels show fewer); the fixed
-# sizes and the budgets (about 100x below the paper's axes) are ours: the paper does not state them.
+# sizes and the budgets (20x-600x below the paper's axes, which end at 2.5e7-6e8 steps) are ours: it states neither.
 TABLE2_GRIDS = {
     "classic": {"buffers": (5, 10, 20, 50, 100), "sample": 5, "samples": (5, 10, 20), "buffer": 20},
     "mujoco": {"buffers": (2, 5, 10), "sample": 2, "samples": (2, 5), "buffer": 10},

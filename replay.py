@@ -4,7 +4,8 @@
 the replay buffer is a single trajectory." A trajectory here is one pass of Algorithm 1's inner loop for
 one thread: t_max steps, which may cross an episode end (the done flags say where). The minibatch of an
 update is every thread's latest trajectory plus ``--sample`` past ones drawn from its own buffer
-(``a2cer.minibatch``); "the latest trajectory is always sampled", so with no past ones it is A2C.
+(``a2cer.minibatch``), before the latest is added (``a2cer.update_once``); "the latest trajectory is always
+sampled", so with no past ones it is A2C.
 
     >>> import numpy as np
     >>> from envs import Envs
@@ -31,7 +32,8 @@ from envs import Envs, InputError
 class Trajectories:
     """M trajectories of T = t_max steps for each of N threads; every array is (N, M, T, ...).
 
-    ``obs`` is raw (normalised at use) and has T + 1 rows, the last being the bootstrap observation s_t.
+    ``obs`` is raw (normalised at use) and has T + 1 rows, the last being the bootstrap observation s_T
+    (Algorithm 1's s_t after the t_max steps).
     """
 
     obs: np.ndarray  # (N, M, T + 1, *obs_shape) raw observations (uint8 images, float64 vectors)
@@ -80,17 +82,19 @@ class Trajectories:
 class ReplayBuffer:
     """Sec. III-B: "for each thread, a replay buffer is created" holding its last ``capacity`` trajectories.
 
-    Storage is one preallocated ring of shape (N, capacity, T, ...): slot ``pos`` is overwritten next,
+    Storage is one preallocated ring of shape (N, capacity, T, ...) (obs T + 1): slot ``pos`` is overwritten next,
     so the oldest trajectory is dropped first. Thread i samples only from row i. ``sample`` draws k
     distinct past trajectories per thread, uniformly or with the softmax priority of Sec. IV-B:
 
         p_j = exp((G_j - max G) / tau) / sum_l exp((G_l - max G) / tau),   tau = --temperature,
 
-    G_j = R at the trajectory's first step, our stand-in for "the return of the entire trajectory" that Sec. III-B
-    stores with it: its discounted rewards up to its first episode end (nothing more at a terminal, the discounted
-    V(final obs) at a time limit), else to its last step plus the discounted V(s_T), by the critic of the time
-    it was collected (a lambda-return with --gae-lambda < 1), in the trainer's reward units (--norm-reward
-    scales them). It is not recomputed, whatever --correction does with the targets.
+    G_j is R at the trajectory's first step: our stand-in for "the return of the entire trajectory" that
+    Sec. III-B stores with it. It sums the discounted rewards up to the trajectory's first episode end (then
+    adds nothing at a terminal, the discounted V(final obs) at a time limit), or else to its last step plus
+    the discounted V(s_T), by the critic of the time it was collected (a lambda-return with --gae-lambda < 1),
+    in the trainer's reward units (--norm-reward scales them); it is not recomputed, whatever --correction does.
+    So G mostly ranks how far a trajectory is from a terminal: on CartPole (reward 1 a step) one that ends in
+    the pole's fall after a step has G = 1, one in mid-episode about the critic's value of its states.
 
     Drawing without replacement uses the Gumbel-top-k trick: the k largest of log p_j + Gumbel noise
     are a sample of k distinct items drawn one after another with probabilities p (renormalised after

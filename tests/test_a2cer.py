@@ -295,6 +295,23 @@ def test_learn_leaves_the_autoreset_rows_out(cartpole):
     np.testing.assert_array_equal(params[0], params[1])
 
 
+def test_a_batch_of_autoreset_steps_alone_makes_no_update(cartpole, tmp_path):
+    # --nsteps 1: after an episode end a thread's one step is its autoreset step; with every thread there, the
+    # batch has no step to learn from (the loss's mean over 0 rows divided by zero).
+    config = Config(nenvs=3, nsteps=1)
+    envs, model = a2cer.build(config, np.random.default_rng(0))
+    envs.close()
+    opt = a2cer.make_optimizer(model, config)
+    params, state = model.flat_params.copy(), opt.state["all"].copy()
+    stats = a2cer.learn(model, opt, cartpole, Trajectories.zeros(3, 1, 1, cartpole), config)  # valid all False
+    np.testing.assert_array_equal(model.flat_params, params)
+    np.testing.assert_array_equal(opt.state["all"], state)  # RMSProp's average not decayed by a zero step
+    assert set(stats) == {"loss", "policy_loss", "value_loss", "entropy", "explained_variance", "grad_norm"}
+    assert all(np.isnan(v) for v in stats.values())
+    summary = a2cer.train(Config(nenvs=1, nsteps=1, total_steps=300, quiet=True, logdir=str(tmp_path / "r")))
+    assert summary["steps"] == 300 and summary["episodes"] > 0  # one thread: an autoreset-only batch per episode
+
+
 def test_minibatch_always_holds_the_latest_trajectory_first(cartpole):
     config = Config(buffer=3, sample=2)
     buf = ReplayBuffer(3, 3, 2, cartpole)
@@ -302,10 +319,35 @@ def test_minibatch_always_holds_the_latest_trajectory_first(cartpole):
     for tag in range(6):
         latest = tagged(cartpole, 3, 2, tag)
         tags, _ = ids(a2cer.minibatch(latest, buf, rng, config))
+        buf.add(latest)
         assert (tags[:, 0] == tag).all()  # Sec. III-B: the latest trajectory is always sampled
         assert tags.shape[1] == 1 + min(tag, 2)
         assert (tags[:, 1:] < tag).all() and (tags[:, 1:] >= tag - 3).all()  # past ones, from the last 3
     assert a2cer.minibatch(latest, None, rng, Config()) is latest  # --buffer 0: on-policy A2C
+
+
+def test_an_update_replays_past_trajectories_distinct_from_the_latest(monkeypatch, tmp_path):
+    # buffer = sample = 3: every stored trajectory is replayed, so adding the latest before the draw would put it
+    # in the batch twice (and drop the oldest); update_once adds it after.
+    config = a2cer.resolve(a2cer.preset_config(nenvs=2, nsteps=4, buffer=3, sample=3, logdir=str(tmp_path / "r")))
+    run, batches, learn = a2cer.start_run(config), [], a2cer.learn
+
+    def learn_and_keep(model, opt, envs, batch, *args):
+        batches.append(batch.obs.copy())  # a copy: update 1's batch is run.seg, which later updates refill
+        return learn(model, opt, envs, batch, *args)
+
+    monkeypatch.setattr(a2cer, "learn", learn_and_keep)
+    latest = []
+    for _ in range(6):
+        a2cer.update_once(run)
+        latest.append(run.seg.obs[:, 0].copy())  # (N, T + 1, obs_dim)
+    run.envs.close()
+    assert [obs.shape[1] for obs in batches] == [1, 2, 3, 4, 4, 4]  # 1 + min(3, stored)
+    for u, obs in enumerate(batches):  # (N, M, T + 1, obs_dim)
+        np.testing.assert_array_equal(obs[:, 0], latest[u])  # Sec. III-B: the latest, first
+        for thread in range(2):  # the past ones: one each of the (up to) 3 updates before, none the latest
+            past = sorted(next(v for v in range(u) if np.array_equal(o, latest[v][thread])) for o in obs[thread, 1:])
+            assert past == list(range(max(0, u - 3), u))
 
 
 def test_minibatch_samples_by_priority_when_asked(cartpole):

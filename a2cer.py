@@ -159,7 +159,7 @@ def nstep_returns(
 ) -> np.ndarray:  # fmt: skip
     """Algorithm 1's returns: R <- V(s_t) (0 at a terminal), then R <- r_i + gamma R for i = t-1 .. t_start.
 
-    Within a segment an episode end cuts the recursion: after a terminal R = 0, after a time limit
+    Within a trajectory an episode end cuts the recursion: after a terminal R = 0, after a time limit
     R = V(final obs), which under NEXT_STEP autoreset is ``values[..., i + 1]``. With ``lam`` < 1 these
     are the lambda-returns R <- r_i + gamma ((1 - lam) V(s_{i+1}) + lam R), whose advantages R - V are
     GAE(lambda) (Schulman et al. 2016); ``lam`` = 1 is exactly Algorithm 1.
@@ -182,10 +182,10 @@ def vtrace(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """V-trace targets (Espeholt et al. 2018, IMPALA) with rho-bar = c-bar = 1 and c_s = lam min(1, rho_s).
 
-    Eq. (1): v_s = V(x_s) + sum_{t>=s} gamma^(t-s) (prod_{s<=i<t} c_i) delta_t,
+    IMPALA's Eq. (1): v_s = V(x_s) + sum_{t>=s} gamma^(t-s) (prod_{s<=i<t} c_i) delta_t,
              delta_t = rho_t (r_t + gamma V(x_{t+1}) - V(x_t)),
     computed by the recursion of Remark 1: v_s - V(x_s) = delta_s + gamma c_s (v_{s+1} - V(x_{s+1})).
-    Sec. 4.1 (end): lam < 1 in c_s mixes in the 1-step targets, as ``--gae-lambda`` does on-policy.
+    Its Sec. 4.1 (end): lam < 1 in c_s mixes in the 1-step targets, as ``--gae-lambda`` does on-policy.
     Sec. 4.2: the policy gradient uses rho_s (r_s + gamma v_{s+1} - V(x_s)).
     Episode ends cut the recursion as in ``nstep_returns``. On-policy (log_ratio = 0) v_s equals the
     lambda-return ``nstep_returns(..., lam)``; at lam = 1 the advantage equals R_s - V(x_s) too.
@@ -342,8 +342,8 @@ def make_optimizer(model: nets.ActorCritic, config: Config) -> nets.RMSProp:
 
 # --- The loop around Algorithm 1, and the command line. ---------------------------------------------
 
-
-PHASES = ("acting", "env stepping", "replay sampling", "learning")  # where update_once spends its time
+# Where update_once spends its time: acting includes the returns, replay sampling the buffer's add.
+PHASES = ("acting", "env stepping", "replay sampling", "learning")
 
 
 @dataclasses.dataclass

@@ -330,7 +330,7 @@ class Envs:
             reward = self.scale_reward(reward, done, live)
         return StepResult(np.asarray(obs, dtype=self.obs_dtype), reward, terminated, truncated, reset_step, episodes)
 
-    def scale_reward(self, reward: np.ndarray, done: np.ndarray, live: np.ndarray | None = None) -> np.ndarray:
+    def scale_reward(self, reward: np.ndarray, done: np.ndarray, live: np.ndarray) -> np.ndarray:
         """r / std(discounted return), clipped; the running return restarts at every episode end.
 
         Only ``live`` members (N,) feed the statistics: a NEXT_STEP reset step is no step of an episode
@@ -338,7 +338,7 @@ class Envs:
         """
         self.discounted_return = self.discounted_return * self.gamma + reward
         if self.training:
-            counted = self.discounted_return if live is None else self.discounted_return[live]
+            counted = self.discounted_return[live]
             if counted.size:
                 self.ret_rms.update(counted)
         self.discounted_return[done] = 0.0

@@ -41,10 +41,10 @@ def test_reward_scaling_restarts_the_return_at_episode_ends_and_clips():
 def test_reward_scaling_is_frozen_at_evaluation():
     envs = Envs("CartPole-v1", 2, seed=0, norm_reward=True)
     for r in np.random.default_rng(2).normal(size=(20, 2)):
-        envs.scale_reward(r, np.array([False, False]))
+        envs.scale_reward(r, np.array([False, False]), np.array([True, True]))
     var = envs.ret_rms.var
     envs.training = False
-    out = envs.scale_reward(np.array([3.0, -1.0]), np.array([True, False]))
+    out = envs.scale_reward(np.array([3.0, -1.0]), np.array([True, False]), np.array([True, True]))
     assert envs.ret_rms.var == var  # statistics frozen
     np.testing.assert_allclose(out, np.array([3.0, -1.0]) / np.sqrt(var + 1e-8))
     envs.close()

@@ -166,7 +166,7 @@ def nstep_returns(
     rewards, terminated, truncated: (..., T); values: (..., T + 1) -> returns (..., T).
     """
     returns = np.empty_like(rewards)
-    ret = values[..., -1]  # R <- V(s_t) at the segment end (0 if terminal: the loop's first pass)
+    ret = values[..., -1]  # R <- V(s_t) at the trajectory's end (0 if terminal: the loop's first pass)
     for i in reversed(range(rewards.shape[-1])):  # a loop over the t_max steps, vectorised over threads
         if lam != 1.0:
             ret = lam * ret + (1.0 - lam) * values[..., i + 1]
@@ -297,10 +297,10 @@ def targets(model: nets.ActorCritic, envs: Envs, obs: np.ndarray, batch: Traject
 
 def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Trajectories, config: Config,
           passes: list | tuple = ()) -> dict:  # fmt: skip
-    """The gradients of Algorithm 1 over the minibatch's valid steps (autoreset steps left out), with the targets
-    of ``targets``, and one RMSProp step with clipping. With a shared trunk and a batch of the latest trajectory
-    alone (A2C), the loss reuses collect's forward ``passes`` (the same parameters, the same states) instead of
-    running its own; a batch with an autoreset step has fewer rows, whose products would round otherwise.
+    """The gradients of Algorithm 1 over the minibatch's valid steps (autoreset steps left out; none at all: no
+    update, NaN statistics), with the targets of ``targets``, and one RMSProp step with clipping. A shared trunk's
+    A2C batch (the latest trajectory alone) reuses collect's forward ``passes`` (the same parameters and states)
+    for the loss; one with an autoreset step has fewer rows, whose products would round otherwise.
     """
     obs, valid = envs.normalize_obs(batch.obs), batch.valid  # (N, M, T + 1, *obs_shape), (N, M, T)
     if not valid.any():  # --nsteps 1, every thread on an autoreset step: nothing to learn from, no update

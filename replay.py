@@ -93,7 +93,8 @@ class ReplayBuffer:
     adds nothing at a terminal, the discounted V(final obs) at a time limit), or else to its last step plus
     the discounted V(s_T), by the critic of the time it was collected (a lambda-return with --gae-lambda < 1),
     in the trainer's reward units (--norm-reward scales them); it is not recomputed, whatever --correction does.
-    A trajectory that starts on an autoreset step (reward 0, never trained on) has G = gamma R of its next step.
+    A trajectory that starts on an autoreset step (reward 0, never trained on) has G = gamma R of its next step
+    (at --gae-lambda 1).
     So G mostly ranks how far a trajectory is from a terminal: on CartPole (reward 1 a step) one that ends in
     the pole's fall after a step has G = 1, one in mid-episode about the critic's value of its states.
 

@@ -298,14 +298,14 @@ def test_learn_leaves_the_autoreset_rows_out(cartpole):
 def test_a_batch_of_autoreset_steps_alone_makes_no_update(cartpole, tmp_path):
     # --nsteps 1: after an episode end a thread's one step is its autoreset step; with every thread there, the
     # batch has no step to learn from (the loss's mean over 0 rows divided by zero).
-    config = Config(nenvs=3, nsteps=1)
+    config = Config(nenvs=3, nsteps=1, rms_tf_like=True)  # RMSProp's average starts at 1: a zero step would decay it
     envs, model = a2cer.build(config, np.random.default_rng(0))
     envs.close()
     opt = a2cer.make_optimizer(model, config)
     params, state = model.flat_params.copy(), opt.state["all"].copy()
     stats = a2cer.learn(model, opt, cartpole, Trajectories.zeros(3, 1, 1, cartpole), config)  # valid all False
     np.testing.assert_array_equal(model.flat_params, params)
-    np.testing.assert_array_equal(opt.state["all"], state)  # RMSProp's average not decayed by a zero step
+    np.testing.assert_array_equal(opt.state["all"], state)
     assert set(stats) == {"loss", "policy_loss", "value_loss", "entropy", "explained_variance", "grad_norm"}
     assert all(np.isnan(v) for v in stats.values())
     summary = a2cer.train(Config(nenvs=1, nsteps=1, total_steps=300, quiet=True, logdir=str(tmp_path / "r")))

@@ -30,7 +30,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import contextlib
 import dataclasses
-import json
 import math
 import signal
 import sys
@@ -280,9 +279,9 @@ def targets(model: nets.ActorCritic, envs: Envs, obs: np.ndarray, batch: Traject
     and importance weights from the current network (vtrace); or ``nstep_returns`` recomputed from the stored rewards
     with the current critic (recompute: a stale bootstrap refreshed, the behaviour policy's actions kept, no weights).
     obs: (N, M, T + 1, *obs_shape) normalised. -> (returns, advantages or None, weights or None), each (N, M, T)."""
-    ends = (batch.terminated, batch.truncated)  # (N, M, T) each: where the recursions are cut
     if config.correction == "none":
         return batch.returns, None, None
+    ends = (batch.terminated, batch.truncated)  # (N, M, T) each: where the recursions are cut
     if config.correction == "recompute":
         values = model.value(obs.reshape(-1, *envs.obs_shape)).reshape(obs.shape[:3])  # (N, M, T + 1): V now
         return nstep_returns(batch.rewards, values, *ends, config.gamma, config.gae_lambda), None, None
@@ -378,9 +377,9 @@ def start_run(config: Config) -> Run:
     run = Run(config, rng, envs, model, opt, seg, replay, n_updates=math.ceil(config.total_steps / (n * t)))
     try:
         if config.load or config.resume:
-            extra = runs.load_checkpoint(config.save if config.resume else config.load, model, run.opt, envs, config)
+            path = config.save if config.resume else config.load
+            extra = runs.load_checkpoint(path, model, run.opt, envs, config, rng)  # a resume: rng restored too
             if config.resume:  # go on exactly where the checkpoint stopped, but for the env states
-                rng.bit_generator.state = json.loads(str(extra["rng"]))
                 run.step, run.update = (int(x) for x in extra["counters"])
                 run.earlier_seconds = float(extra["seconds"]) if "seconds" in extra else math.nan
                 if replay is not None:

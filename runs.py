@@ -450,10 +450,12 @@ def read_checkpoint_config(path: str, env: str | None = None) -> dict:
 
 
 def load_checkpoint(
-    path: str, model: nets.ActorCritic, opt: nets.RMSProp | None, envs: Envs, config=None
-) -> dict[str, np.ndarray]:
-    """Load a checkpoint into model, optimizer and env statistics; -> its other arrays. InputError if unfit,
-    and for the --resume of ``config`` if the checkpoint is another run's (a setting of the run differs)."""
+    path: str, model: nets.ActorCritic, opt: nets.RMSProp | None, envs: Envs, config=None,
+    rng: np.random.Generator | None = None,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """Load a checkpoint into model, optimizer and env statistics, and for the --resume of ``config`` its random
+    generator state into ``rng``; -> its other arrays. InputError if unfit, and for a resume if the checkpoint is
+    another run's (a setting of the run differs) or lacks the generator state or step counters."""
     stored = read_checkpoint_config(path, envs.env_id)
     if config is not None and config.resume:
         if differ := sorted(cli.differing_settings(stored, config)):
@@ -470,9 +472,9 @@ def load_checkpoint(
         extra = read_checkpoint(path, model, opt)
     except ValueError as e:
         raise InputError(str(e)) from None
-    if config is not None and config.resume:  # what start_run restores besides (a file made by hand may lack it)
+    if config is not None and config.resume:  # the run goes on with them (a file made by hand may lack them)
         try:
-            np.random.default_rng().bit_generator.state = json.loads(str(extra["rng"]))  # a state it takes
+            rng.bit_generator.state = json.loads(str(extra["rng"]))
             fits = extra["counters"].shape == (2,) and extra["counters"].dtype.kind in "iu"
         except (ValueError, KeyError, TypeError):
             fits = False

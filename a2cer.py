@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import os
 
-# The networks are small: BLAS threads cost more in synchronisation than they bring (bench.py: replay training
-# about 2.8x faster with one thread on 2 cores). Set before NumPy loads its BLAS; a value in the environment wins.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+# BLAS threads, set before NumPy loads (the environment's count wins: BLAS_THREADS): one for the MLPs (bench.py: replay
+# 2.8x faster than with two on 2 cores), two for Atari's CNN (start_run); idle, they sleep at once, not after 2^28.
+BLAS_THREADS = os.environ.get("OPENBLAS_NUM_THREADS")
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_THREAD_TIMEOUT"):
+    os.environ.setdefault(_var, "4" if _var == "OPENBLAS_THREAD_TIMEOUT" else "1")
 
 import contextlib
 import dataclasses
@@ -369,6 +370,7 @@ def start_run(config: Config) -> Run:
     """The envs, network, optimizer and replay buffer for a resolved ``config``; restored from its --load or
     --resume checkpoint (a resumed run goes on with the stored RNG, counters, replay buffer and wall seconds)."""
     runs.keep_freed_memory()  # Atari's large temporaries reused, not zeroed by the kernel at every update
+    runs.use_blas_threads(runs.training_blas_threads(config.env, BLAS_THREADS))  # Atari's CNN: two
     rng = np.random.default_rng(config.seed)
     envs, model = build(config, rng)
     n, t = config.nenvs, config.nsteps
@@ -438,8 +440,7 @@ def train(config: Config) -> dict:
         cleanup.callback(log.close)
         progress = cli.ProgressLine(run.n_updates * config.nenvs * config.nsteps, config.quiet, run.step)
         cleanup.callback(progress.done)
-        if not config.quiet:
-            cli.print_start(config, cli.as_flags(preset), run.replay, run.step)
+        cli.print_start(config, cli.as_flags(preset), run.replay, run.step)  # unless --quiet
         recent: deque = deque(log.kept_returns[-100:], maxlen=100)  # Sec. III-C's running average (window 100: ours)
         stop = cli.catch_stop_signals(cleanup)  # SIGINT, SIGTERM, SIGHUP: stop after this update, checkpointed
         while run.update < run.n_updates and stop["signal"] is None:  # Algorithm 1: for T < T_max

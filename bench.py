@@ -9,15 +9,15 @@ processes where training uses them: Atari), stepped with random actions; (2) tra
 (``--buffer 0``); (3) training steps/s with replay (``--buffer 10 --sample 5``); (4) each training
 figure as a ratio of (1); (5) where the training time goes; (6) peak memory, and the memory growth
 between the middle and the end of a longer replay run; for Atari games also (7) the same speeds in
-emulator frames per second (4 per agent step); (8) the BLAS kernels (``runs.blas_core``). Pong is left
+emulator frames per second (4 per agent step); (8) the BLAS kernels (``runs.blas_core``) and threads. Pong is left
 out of the default list when ale-py is not installed. The three speeds are measured in turn within each
 repeat (so a noisy neighbour hits all of them alike) and each figure is the median over the repeats,
 after a warm-up. Training is ``a2cer.train``'s own loop body, ``a2cer.update_once``, without the file
 output; the time per phase is the one it records in every run's summary.json.
 
-``--cnn`` times the Nature CNN of the Atari runs (float32, as trained) layer by layer, forward and
-backward, at the acting batch (16 observations) and the learning batch (16 x 5), against ``np.matmul``
-alone on the matrices of the same shapes: each layer's GFLOP/s beside the matrix product's, the limit it
+``--cnn`` times the Nature CNN of the Atari runs (float32 and the BLAS threads, as trained) layer by layer,
+forward and backward, at the acting batch (16 observations) and the learning batch (16 x 5), against
+``np.matmul`` alone on the matrices of the same shapes: each layer's GFLOP/s beside the matrix product's, the limit it
 can approach on this machine, and the time outside the products (im2col copies, col2im, bias, ReLU).
 """
 
@@ -110,6 +110,7 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
         "frames_per_step": ATARI_FRAME_SKIP if is_atari(env_id) else 1,
         "workers": a2c.config.workers,
         "blas_core": runs.blas_core(),  # the BLAS kernels: they move the speed as they move the results
+        "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],  # as start_run set them for this env
     }
     result["a2c_ratio"] = result["a2c_sps"] / result["raw_sps"]
     result["replay_ratio"] = result["replay_sps"] / result["raw_sps"]
@@ -147,6 +148,7 @@ def bench_cnn(batch: int, repeats: int, seconds: float) -> list[dict]:
     """Per layer of the Atari CNN at ``batch``: forward and backward seconds and GFLOP/s, and the same for
     np.matmul alone on that layer's matrix shapes (measured in turn, median over ``repeats``)."""
     runs.keep_freed_memory()  # as in training (a2cer.start_run): the im2col matrices are not mapped afresh each call
+    runs.use_blas_threads(runs.training_blas_threads("PongNoFrameskip-v4", a2cer.BLAS_THREADS))  # and its threads
     rng = np.random.default_rng(0)
     trunk = nets.cnn((84, 84, 4), rng, dtype=np.float32)
     x = rng.uniform(0, 1, (batch, 84, 84, 4)).astype(np.float32)
@@ -207,7 +209,8 @@ def print_table(results: list[dict]) -> None:
         for name in ("a2c", "replay"):
             parts = ", ".join(f"{k} {v:.0%}" for k, v in r[f"{name}_breakdown"].items())
             print(f"{r['env']} {name}: {parts}")
-    print(f"BLAS kernels: {results[0]['blas_core']}, OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
+    threads = ", ".join(f"{r['env']} {r['blas_threads']}" for r in results)
+    print(f"BLAS kernels: {results[0]['blas_core']}; threads: {threads}")
 
 
 def main(argv: list[str] | None = None) -> int:

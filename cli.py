@@ -341,7 +341,9 @@ def validate(config) -> None:
 
 
 def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: int) -> None:
-    """The run's first lines: its shape, the preset it got, replay memory, where a resume starts."""
+    """The run's first lines (none with --quiet): its shape, the preset it got, replay memory, where a resume starts."""
+    if config.quiet:
+        return
     target = "" if config.correction == "none" else f", correction {config.correction}"
     print(f"A2CER on {config.env}: {config.nenvs} threads x {config.nsteps} steps, buffer {config.buffer}, "
           f"sample {config.sample}{target}; outputs in {config.logdir}")  # fmt: skip

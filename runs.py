@@ -37,7 +37,7 @@ import numpy as np
 import cli
 import nets
 import plots
-from envs import Envs, InputError, check_env_id
+from envs import Envs, InputError, check_env_id, is_atari
 
 PROGRESS_FIELDS = (
     "step updates fps return_mean return_median return_min return_max "
@@ -64,11 +64,9 @@ def write_atomic(path: str, content: str | bytes | Callable[[BinaryIO], None]) -
         raise
 
 
-def blas_core() -> str | None:
-    """The CPU kernels NumPy's OpenBLAS runs ("SkylakeX", "Haswell", ...), or None for another BLAS.
-
-    OpenBLAS picks them from the CPU (SkylakeX on one with AVX-512); ``OPENBLAS_CORETYPE`` overrides the pick.
-    """
+def blas_function(name: str):
+    """The function ``name`` ("openblas_get_corename", ...) of the OpenBLAS that NumPy has loaded (NumPy's wheels call
+    it ``scipy_<name>64_``), or None for another BLAS."""
     numpy_dir = os.path.dirname(np.__file__)
     for path in glob.glob(os.path.join(numpy_dir, "..", "numpy.libs", "*openblas*")) + glob.glob(
         os.path.join(numpy_dir, ".dylibs", "*openblas*")
@@ -77,12 +75,39 @@ def blas_core() -> str | None:
             lib = ctypes.CDLL(path)  # the library NumPy has loaded already: the same handle
         except OSError:
             continue
-        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename"):
-            get_corename = getattr(lib, name, None)
-            if get_corename is not None:
-                get_corename.restype = ctypes.c_char_p
-                return get_corename().decode()
+        for symbol in (f"scipy_{name}64_", f"scipy_{name}", name):
+            if (function := getattr(lib, symbol, None)) is not None:
+                return function
     return None
+
+
+def blas_core() -> str | None:
+    """The CPU kernels NumPy's OpenBLAS runs ("SkylakeX", "Haswell", ...), or None for another BLAS.
+
+    OpenBLAS picks them from the CPU (SkylakeX on one with AVX-512); ``OPENBLAS_CORETYPE`` overrides the pick.
+    """
+    get_corename = blas_function("openblas_get_corename")
+    if get_corename is None:
+        return None
+    get_corename.restype = ctypes.c_char_p
+    return get_corename().decode()
+
+
+def training_blas_threads(env_id: str, given: str | None) -> str:
+    """The BLAS threads a run of ``env_id`` trains with: ``given`` (OPENBLAS_NUM_THREADS as the user set it), else
+    two for Atari, whose CNN products take the core that the emulator workers leave idle while the network runs
+    (bench.py, Pong: A2C 1.12-1.31x and replay 1.39-1.47x the steps/s of one thread), else one."""
+    return given or ("2" if is_atari(env_id) else "1")
+
+
+def use_blas_threads(threads: str) -> None:
+    """Run NumPy's OpenBLAS with ``threads`` (a count, as OPENBLAS_NUM_THREADS gives it) from now on, and say so in
+    OPENBLAS_NUM_THREADS, which config.json records and a resume command repeats (OpenBLAS reads it only as it
+    loads). Nothing for another BLAS, or a value that is no count (OpenBLAS ignored it as it loaded)."""
+    set_num_threads = blas_function("openblas_set_num_threads")
+    if set_num_threads is not None and threads.isdigit() and int(threads) > 0:
+        set_num_threads(int(threads))
+        os.environ["OPENBLAS_NUM_THREADS"] = threads
 
 
 def keep_freed_memory() -> bool:

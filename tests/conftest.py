@@ -5,6 +5,7 @@ import os
 import pytest
 
 import a2cer  # noqa: F401  (imported first: it limits BLAS to one thread before NumPy loads)
+import runs
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -15,3 +16,12 @@ def scratch_working_folder(tmp_path_factory):
     os.chdir(tmp_path_factory.mktemp("cwd"))
     yield
     os.chdir(before)
+
+
+@pytest.fixture(autouse=True)
+def blas_threads_restored():
+    """A run sets the process's BLAS threads (``a2cer.start_run``: two for Atari); the next test has again those
+    that a2cer set as it loaded, in OpenBLAS and in OPENBLAS_NUM_THREADS (which a subprocess inherits)."""
+    threads = os.environ["OPENBLAS_NUM_THREADS"]
+    yield
+    runs.use_blas_threads(threads)

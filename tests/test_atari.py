@@ -1,6 +1,7 @@
 """Atari: the DeepMind preprocessing on a real ALE game, episodic life, reward clipping, image replay."""
 
 import importlib.util
+import json
 
 import numpy as np
 import pytest
@@ -8,6 +9,7 @@ import pytest
 import a2cer
 import cli
 import envs as envs_module
+import runs
 from envs import Envs, InputError
 
 needs_ale = pytest.mark.skipif(
@@ -100,6 +102,24 @@ def test_atari_trains_with_image_replay(tmp_path, capsys):
     with np.load(summary["model"]) as data:
         assert data["replay/obs"].dtype == np.uint8 and data["replay/obs"].shape == (2, 2, 4, 84, 84, 4)
         assert data["param/trunk.0.W"].shape == (8, 8, 4, 32)
+
+
+@needs_ale
+def test_atari_trains_with_two_blas_threads_and_an_mlp_with_one_unless_a_count_is_given(tmp_path, monkeypatch):
+    # The CNN's products take the core the emulator workers leave idle (bench.py: Pong A2C 1.2x, replay 1.4x); an
+    # MLP's small ones are faster on one. config.json records the count in use, which a resume must repeat.
+    threads_in_use = runs.blas_function("openblas_get_num_threads")
+    if threads_in_use is None:
+        pytest.skip("NumPy's BLAS is not OpenBLAS")
+    for given, env_id, expected in ((None, "PongNoFrameskip-v4", 2), (None, "CartPole-v1", 1),
+                                    ("1", "PongNoFrameskip-v4", 1), ("3", "CartPole-v1", 3)):  # fmt: skip
+        monkeypatch.setattr(a2cer, "BLAS_THREADS", given)  # OPENBLAS_NUM_THREADS as a2cer loaded: unset, or a count
+        logdir = tmp_path / f"{env_id}-{given}"
+        small = dict(nenvs=2, nsteps=2, total_steps=4, workers=False, quiet=True)
+        a2cer.train(a2cer.preset_config(env_id, logdir=str(logdir), **small))
+        assert threads_in_use() == expected, (given, env_id)
+        recorded = json.loads((logdir / "config.json").read_text())["blas_threads"]["OPENBLAS_NUM_THREADS"]
+        assert recorded == str(expected), (given, env_id)
 
 
 def noop_game(fire_reset: bool, steps: int) -> tuple[int, list]:

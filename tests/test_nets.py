@@ -187,10 +187,12 @@ def test_joined_acting_passes_are_the_forward_pass_over_their_rows(images, arch)
 
 @pytest.mark.skipif(runs.blas_core() != "SkylakeX", reason="the recorded runs' BLAS kernels")
 @pytest.mark.parametrize("images", [True, False])
-def test_joined_passes_are_a_second_pass_bit_for_bit_with_the_recorded_runs_kernels(images):
+@pytest.mark.parametrize("blas_threads", ["1", "2"])  # 2: Atari's default (a2cer.start_run)
+def test_joined_passes_are_a_second_pass_bit_for_bit_with_the_recorded_runs_kernels(images, blas_threads):
     """With OpenBLAS's SkylakeX kernels, float32 and 16 threads (the recorded runs'), the join gives the bits of a
     second pass: reusing the passes left those runs as they were. Fails where the products round a row otherwise
     at 16 and 80 rows (another OpenBLAS, other kernels), where the recorded runs would no longer repeat."""
+    runs.use_blas_threads(blas_threads)  # the next test has a2cer's count again (conftest)
     rng = np.random.default_rng(5)
     n, t, shape = 16, 5, ((84, 84, 4) if images else 4)  # the Pong and CartPole networks (the rounding is the shapes')
     model = nets.ActorCritic(shape, "discrete", 6, rng, hidden=(512,) if images else (64, 64), arch="shared",

@@ -148,11 +148,11 @@ def test_config_names_the_blas_kernels_that_rounded_the_run(tmp_path):
 
 def test_a_resumed_run_keeps_the_run_information_of_its_earlier_parts(tmp_path, monkeypatch):
     logdir = str(tmp_path / "run")
-    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    monkeypatch.setattr(a2cer, "BLAS_THREADS", "1")  # the count given as a2cer loaded
     a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400, quiet=True, logdir=logdir))
     first = json.loads((tmp_path / "run" / "config.json").read_text())
     for steps, threads in ((800, "2"), (1200, "1")):  # two more parts, one of them with another BLAS count
-        monkeypatch.setenv("OPENBLAS_NUM_THREADS", threads)
+        monkeypatch.setattr(a2cer, "BLAS_THREADS", threads)
         stored = runs.stored_settings(logdir, {})
         a2cer.train(a2cer.cli.config_from_dict(a2cer.Config, stored, resume=True, total_steps=steps))
     doc = json.loads((tmp_path / "run" / "config.json").read_text())

@@ -392,9 +392,11 @@ class ActorCritic:
             self.grads["log_std"] = self.flat_grads[offset:]
 
     def input(self, obs: np.ndarray) -> np.ndarray:
-        """Observations in the network's dtype; image pixels scaled from [0, 255] to [0, 1]."""
-        x = np.asarray(obs, dtype=self.dtype)
-        return x * self.dtype.type(1.0 / 255.0) if self.images else x
+        """Observations in the network's dtype; image pixels scaled from [0, 255] to [0, 1] (converted and scaled in
+        one pass: the bits of converting first, then multiplying)."""
+        if self.images:
+            return np.multiply(obs, self.dtype.type(1.0 / 255.0), dtype=self.dtype)
+        return np.asarray(obs, dtype=self.dtype)
 
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """obs: (B, *obs_shape) -> (policy head output (B, action_dim), values (B,)); keeps caches."""

@@ -344,11 +344,14 @@ def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: in
     """The run's first lines (none with --quiet): its shape, the preset it got, replay memory, where a resume starts."""
     if config.quiet:
         return
-    target = "" if config.correction == "none" else f", correction {config.correction}"
+    prioritized = f", prioritized (temperature {config.temperature:g})" if config.prioritized else ""
+    target = prioritized + ("" if config.correction == "none" else f", correction {config.correction}")
     print(f"A2CER on {config.env}: {config.nenvs} threads x {config.nsteps} steps, buffer {config.buffer}, "
           f"sample {config.sample}{target}; outputs in {config.logdir}")  # fmt: skip
     if preset_flags:
         print(f"preset for {config.env} (--preset {config.preset}): {preset_flags} (a flag you give wins)")
+    elif config.preset == "env" and config.env not in PRESETS:
+        print(f"no preset for {config.env}: the defaults of --help (presets: {', '.join(PRESETS)})")
     per_update = config.nenvs * config.nsteps
     if config.total_steps % per_update:
         steps = -(-config.total_steps // per_update) * per_update
@@ -427,7 +430,8 @@ class ProgressLine:
         sps = self.steps_per_second(step)
         mean = f"{np.mean(recent):8.2f}" if recent else "     n/a"
         eta = max(self.total - step, 0) / max(sps, 1e-9)
-        line = f"step {step:>10,}/{self.total:,}  {sps:7.0f} steps/s  return(100) {mean}  ETA {eta:6.0f}s"
+        eta_text = f"{eta:6.0f}s" if eta < 3600 else f"{eta // 3600:3.0f}h{eta % 3600 // 60:02.0f}m"
+        line = f"step {step:>10,}/{self.total:,}  {sps:7.0f} steps/s  return(100) {mean}  ETA {eta_text}"
         print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", flush=True)
 
     def done(self) -> None:

@@ -346,7 +346,7 @@ def stored_settings(logdir: str, overrides: dict) -> dict:
         parent = os.path.dirname(os.path.abspath(logdir))
         listed = sorted(os.listdir(parent)) if os.path.isdir(parent) else []
         runs = [d for d in listed if os.path.isfile(os.path.join(parent, d, "config.json"))]
-        found = f"; run folders in {parent}: {', '.join(runs[:8])}" if runs else ""
+        found = f"; run folders in {parent}: {', '.join(runs[:8])}{', ...' if len(runs) > 8 else ''}" if runs else ""
         raise InputError(f"cannot resume {logdir}: no such folder{found}")
     path = os.path.join(logdir, "config.json")
     try:
@@ -550,8 +550,11 @@ def finish(config, run, episodes: int, recent: deque, progress: cli.ProgressLine
         print(f"outputs in {config.logdir}; plot them with: {cli.command(plots.__file__, logdir)}")
         if signal_name:
             a2cer_py = os.path.join(os.path.dirname(plots.__file__), "a2cer.py")
-            threads = sorted((k, v) for k, v in os.environ.items() if k.endswith("_NUM_THREADS") and v != "1")
-            same = "".join(f"{k}={shlex.quote(v)} " for k, v in threads)  # a2cer.py sets 1: the seeds repeat with them
+            own = {"OPENBLAS_NUM_THREADS": training_blas_threads(config.env, None)}  # a2cer's counts: 1, Atari's 2
+            threads = [
+                (k, v) for k, v in sorted(os.environ.items()) if k.endswith("_NUM_THREADS") and v != own.get(k, "1")
+            ]
+            same = "".join(f"{k}={shlex.quote(v)} " for k, v in threads)  # other counts: the seeds repeat with them
             print(f"continue with: {same}{cli.command(a2cer_py, '--resume', logdir)}")
     return summary
 

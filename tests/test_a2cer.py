@@ -1,11 +1,13 @@
 """a2cer.py: returns, V-trace, the replay buffer, the minibatch rule, the run outputs and learning."""
 
+import collections
 import dataclasses
 import json
 import os
 import platform
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -480,6 +482,31 @@ def test_training_with_worker_processes_gives_the_same_model(tmp_path):
     ma, mb = model_arrays(a["model"]), model_arrays(b["model"])
     for k in ma:
         np.testing.assert_array_equal(ma[k], mb[k], err_msg=k)
+
+
+def test_the_first_lines_name_the_sampling_and_say_when_no_preset_applies(capsys):
+    # A prioritised run printed "buffer 10, sample 5" alone; an env without a preset (or a mistyped Atari id such as
+    # ALE/Pong-v5) trained on --help's defaults without a word.
+    for overrides, shown, missing in (
+        ({"buffer": 10, "sample": 5, "prioritized": True, "temperature": 10.0},
+         "sample 5, prioritized (temperature 10)", "no preset"),
+        ({"env": "Acrobot-v1"}, "no preset for Acrobot-v1: the defaults of --help (presets: CartPole-v1,",
+         "preset for"),
+        ({"preset": "none"}, "A2CER on CartPole-v1", "preset"),
+    ):  # fmt: skip
+        config = a2cer.resolve(a2cer.preset_config(**overrides))
+        cli.print_start(config, cli.as_flags(cli.preset_settings(config.env, config.preset)), None, 0)
+        out = capsys.readouterr().out
+        assert shown in out and missing not in out.replace(shown, ""), (overrides, out)
+
+
+@pytest.mark.parametrize("eta, shown", [(10_170, "ETA   2h49m"), (1_830, "ETA   1830s")])
+def test_the_progress_line_gives_hours_and_minutes_past_an_hour(capsys, eta, shown):
+    # 10M frames of Pong showed "ETA  10153s". 10,000 steps in 100 s: 100 steps/s, so eta * 100 steps are left.
+    progress = cli.ProgressLine(10_000 + eta * 100, quiet=False)
+    progress.t0 = time.time() - 100.0
+    progress.show(10_000, collections.deque([1.0]), force=True)
+    assert capsys.readouterr().out.rstrip("\n").endswith(shown)
 
 
 def test_cli_run_writes_the_four_outputs_and_eval_reads_them(tmp_path):

@@ -13,6 +13,7 @@ import types
 
 import numpy as np
 import pytest
+from test_atari import needs_ale
 
 import a2cer
 import nets
@@ -166,16 +167,35 @@ def test_a_resumed_run_keeps_the_run_information_of_its_earlier_parts(tmp_path, 
     assert json.loads((tmp_path / "run" / "config.json").read_text())["earlier_parts"] == []
 
 
-def finish_line(tmp_path, capsys, env, earlier_seconds):
-    """runs.finish for a run of ``env`` with no episode, resumed after ``earlier_seconds``: (summary, the end line)."""
+def finish_line(tmp_path, capsys, env, earlier_seconds, signal_name=None):
+    """runs.finish for a run of ``env`` with no episode, resumed after ``earlier_seconds``, stopped by
+    ``signal_name`` (or not): (summary, the end line; all the lines printed with a signal)."""
     config = a2cer.resolve(a2cer.preset_config(env, logdir=str(tmp_path / env)))
     os.makedirs(config.logdir)
     phases = dict.fromkeys(a2cer.PHASES, 0.0)
-    run = types.SimpleNamespace(
-        step=40, update=1, n_updates=1, seconds=phases, started=time.time(), earlier_seconds=earlier_seconds
-    )
-    summary = runs.finish(config, run, 0, collections.deque(), a2cer.cli.ProgressLine(40, True), None)
-    return summary, capsys.readouterr().out.splitlines()[0]
+    run = types.SimpleNamespace(  # a stop before the last update, if any
+        step=40, update=1, n_updates=1 + bool(signal_name), seconds=phases, started=time.time(),
+        earlier_seconds=earlier_seconds,
+    )  # fmt: skip
+    summary = runs.finish(config, run, 0, collections.deque(), a2cer.cli.ProgressLine(40, True), signal_name)
+    lines = capsys.readouterr().out.splitlines()
+    return summary, lines if signal_name else lines[0]
+
+
+@pytest.mark.parametrize(
+    "env, threads, prefix",
+    [("CartPole-v1", "1", ""), ("CartPole-v1", "2", "OPENBLAS_NUM_THREADS=2 "),
+     pytest.param("PongNoFrameskip-v4", "2", "", marks=needs_ale),
+     pytest.param("PongNoFrameskip-v4", "1", "OPENBLAS_NUM_THREADS=1 ", marks=needs_ale)],
+)  # fmt: skip
+def test_the_resume_command_names_a_blas_count_only_where_a2cer_would_choose_another(
+    tmp_path, capsys, monkeypatch, env, threads, prefix
+):
+    # The seeds repeat only with the same count; a2cer.py chooses 1, and 2 for Atari, where nothing is given.
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", threads)
+    lines = finish_line(tmp_path, capsys, env, 0.0, signal_name="SIGINT")[1]
+    hint = [line for line in lines if line.startswith("continue with: ")]
+    assert len(hint) == 1 and hint[0].startswith(f"continue with: {prefix}") and hint[0].count("=") == bool(prefix)
 
 
 @pytest.mark.parametrize(

@@ -104,6 +104,18 @@ def test_out_of_range_flags(tmp_path, args, message):
     assert not (tmp_path / "new").exists()
 
 
+def test_a_resume_of_a_missing_folder_lists_the_run_folders_beside_it_and_says_when_the_list_is_cut(tmp_path):
+    for n in range(9):  # one more than the message lists
+        (tmp_path / f"run{n}").mkdir()
+        (tmp_path / f"run{n}" / "config.json").write_text("{}")
+    with pytest.raises(a2cer.InputError) as e:
+        runs.stored_settings(str(tmp_path / "runn"), {})
+    assert str(e.value).endswith(f"run folders in {tmp_path}: {', '.join(f'run{n}' for n in range(8))}, ...")
+    (tmp_path / "run8" / "config.json").unlink()
+    with pytest.raises(a2cer.InputError, match=r"run6, run7$"):  # all of them
+        runs.stored_settings(str(tmp_path / "runn"), {})
+
+
 def test_resume_errors(finished_run, tmp_path):
     assert_one_line_error(cli("--resume", str(tmp_path / "nothing")), "no such folder")
     (tmp_path / "empty").mkdir()

@@ -24,7 +24,7 @@ from __future__ import annotations
 import os
 
 # BLAS threads, set before NumPy loads (the environment's count wins: BLAS_THREADS): one for the MLPs (bench.py: replay
-# 2.8x faster than with two on 2 cores), two for Atari's CNN (start_run); idle, they sleep at once, not after 2^28.
+# 2.8x faster than with two on 2 cores), two for Atari's CNN (build); idle, they sleep at once, not after 2^28.
 BLAS_THREADS = os.environ.get("OPENBLAS_NUM_THREADS")
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_THREAD_TIMEOUT"):
     os.environ.setdefault(_var, "4" if _var == "OPENBLAS_THREAD_TIMEOUT" else "1")
@@ -322,6 +322,7 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
 
 def build(config: Config, rng: np.random.Generator, training: bool = True) -> tuple[Envs, nets.ActorCritic]:
     """The vector env and the network for ``config``."""
+    runs.use_blas_threads(runs.training_blas_threads(config, BLAS_THREADS))  # Atari's CNN: two; a resume: as before
     workers = training and bool(config.workers)  # evaluation and recording step in this process
     envs = Envs(
         config.env, config.nenvs, config.seed, norm_obs=config.norm_obs, norm_reward=config.norm_reward,
@@ -370,7 +371,6 @@ def start_run(config: Config) -> Run:
     """The envs, network, optimizer and replay buffer for a resolved ``config``; restored from its --load or
     --resume checkpoint (a resumed run goes on with the stored RNG, counters, replay buffer and wall seconds)."""
     runs.keep_freed_memory()  # Atari's large temporaries reused, not zeroed by the kernel at every update
-    runs.use_blas_threads(runs.training_blas_threads(config.env, BLAS_THREADS))  # Atari's CNN: two
     rng = np.random.default_rng(config.seed)
     envs, model = build(config, rng)
     n, t = config.nenvs, config.nsteps

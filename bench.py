@@ -23,7 +23,7 @@ can approach on this machine, and the time outside the products (im2col copies, 
 
 from __future__ import annotations
 
-import a2cer  # first: it limits BLAS to one thread before NumPy loads
+import a2cer  # first: it sets the BLAS threads before NumPy loads
 
 # isort: split
 import argparse
@@ -110,7 +110,7 @@ def bench_env(env_id: str, nenvs: int, nsteps: int, repeats: int, seconds: float
         "frames_per_step": ATARI_FRAME_SKIP if is_atari(env_id) else 1,
         "workers": a2c.config.workers,
         "blas_core": runs.blas_core(),  # the BLAS kernels: they move the speed as they move the results
-        "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],  # as start_run set them for this env
+        "blas_threads": os.environ["OPENBLAS_NUM_THREADS"],  # as a2cer.build set them for this env
     }
     result["a2c_ratio"] = result["a2c_sps"] / result["raw_sps"]
     result["replay_ratio"] = result["replay_sps"] / result["raw_sps"]
@@ -148,7 +148,7 @@ def bench_cnn(batch: int, repeats: int, seconds: float) -> list[dict]:
     """Per layer of the Atari CNN at ``batch``: forward and backward seconds and GFLOP/s, and the same for
     np.matmul alone on that layer's matrix shapes (measured in turn, median over ``repeats``)."""
     runs.keep_freed_memory()  # as in training (a2cer.start_run): the im2col matrices are not mapped afresh each call
-    runs.use_blas_threads(runs.training_blas_threads("PongNoFrameskip-v4", a2cer.BLAS_THREADS))  # and its threads
+    runs.use_blas_threads(runs.training_blas_threads(a2cer.Config(env="PongNoFrameskip-v4"), a2cer.BLAS_THREADS))
     rng = np.random.default_rng(0)
     trunk = nets.cnn((84, 84, 4), rng, dtype=np.float32)
     x = rng.uniform(0, 1, (batch, 84, 84, 4)).astype(np.float32)

@@ -64,7 +64,7 @@ def write_atomic(path: str, content: str | bytes | Callable[[BinaryIO], None]) -
         raise
 
 
-def blas_function(name: str):
+def blas_function(name: str) -> Callable | None:
     """The function ``name`` ("openblas_get_corename", ...) of the OpenBLAS that NumPy has loaded (NumPy's wheels call
     it ``scipy_<name>64_``), or None for another BLAS."""
     numpy_dir = os.path.dirname(np.__file__)
@@ -93,21 +93,40 @@ def blas_core() -> str | None:
     return get_corename().decode()
 
 
-def training_blas_threads(env_id: str, given: str | None) -> str:
-    """The BLAS threads a run of ``env_id`` trains with: ``given`` (OPENBLAS_NUM_THREADS as the user set it), else
-    two for Atari, whose CNN products take the core that the emulator workers leave idle while the network runs
-    (bench.py, Pong: A2C 1.12-1.31x and replay 1.39-1.47x the steps/s of one thread), else one."""
-    return given or ("2" if is_atari(env_id) else "1")
+def thread_count(value: str | None) -> str | None:
+    """``value`` as a positive count of threads ("2" for " 2" or "02"), or None (unset, 0, "abc")."""
+    text = (value or "").strip()
+    return str(int(text)) if text.isdecimal() and int(text) > 0 else None
+
+
+def default_blas_threads(env_id: str) -> str:
+    """The BLAS threads of a new run of ``env_id`` where none are given: two for Atari, whose CNN products take the
+    core that the emulator workers leave idle while the network runs (bench.py, Pong: A2C 1.12-1.31x and replay
+    1.39-1.47x the steps/s of one thread), else one (an MLP's small products: docs/results.md, Speed)."""
+    return "2" if is_atari(env_id) else "1"
+
+
+def training_blas_threads(config, given: str | None) -> str:
+    """The BLAS threads a run trains (or is evaluated) with: ``given`` (OPENBLAS_NUM_THREADS as the user set it), else
+    the count a resumed run had (its config.json: the seeds repeat with it), else ``default_blas_threads``."""
+    if count := thread_count(given):
+        return count
+    if config.resume:
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, AttributeError):
+            with open(os.path.join(config.logdir, "config.json")) as f:
+                if count := thread_count(json.load(f)["blas_threads"]["OPENBLAS_NUM_THREADS"]):
+                    return count
+    return default_blas_threads(config.env)
 
 
 def use_blas_threads(threads: str) -> None:
-    """Run NumPy's OpenBLAS with ``threads`` (a count, as OPENBLAS_NUM_THREADS gives it) from now on, and say so in
-    OPENBLAS_NUM_THREADS, which config.json records and a resume command repeats (OpenBLAS reads it only as it
-    loads). Nothing for another BLAS, or a value that is no count (OpenBLAS ignored it as it loaded)."""
-    set_num_threads = blas_function("openblas_set_num_threads")
-    if set_num_threads is not None and threads.isdigit() and int(threads) > 0:
-        set_num_threads(int(threads))
-        os.environ["OPENBLAS_NUM_THREADS"] = threads
+    """Run NumPy's OpenBLAS with ``threads`` (a count) from now on, and write the count it runs with (it caps it at
+    its limit) into OPENBLAS_NUM_THREADS, which config.json records and a resume command repeats (OpenBLAS reads
+    the variable only as it loads). Nothing for another BLAS, or a value that is no count."""
+    set_num_threads, count = blas_function("openblas_set_num_threads"), thread_count(threads)
+    if set_num_threads is not None and count is not None:
+        set_num_threads(int(count))
+        os.environ["OPENBLAS_NUM_THREADS"] = str(blas_function("openblas_get_num_threads")())
 
 
 def keep_freed_memory() -> bool:
@@ -550,7 +569,7 @@ def finish(config, run, episodes: int, recent: deque, progress: cli.ProgressLine
         print(f"outputs in {config.logdir}; plot them with: {cli.command(plots.__file__, logdir)}")
         if signal_name:
             a2cer_py = os.path.join(os.path.dirname(plots.__file__), "a2cer.py")
-            own = {"OPENBLAS_NUM_THREADS": training_blas_threads(config.env, None)}  # a2cer's counts: 1, Atari's 2
+            own = {"OPENBLAS_NUM_THREADS": default_blas_threads(config.env)}  # a2cer's own counts: 1, Atari's 2
             threads = [
                 (k, v) for k, v in sorted(os.environ.items()) if k.endswith("_NUM_THREADS") and v != own.get(k, "1")
             ]

@@ -202,7 +202,7 @@ def bad_job(jobs: list[Job]) -> str | None:
     that gives a flag the sweep sets itself (``SWEEPS_OWN``, --resume, --eval), that shares its folder with another
     (a repeated seed or setting), or whose folder holds a run of other settings (another --flags: it would be
     taken as finished, or resumed), found before any run starts; -> its one-line message, or None."""
-    import a2cer  # its limit of one BLAS thread is what every run gets anyway
+    import a2cer  # here only to check the flags: each run gets one BLAS thread (ONE_BLAS_THREAD)
 
     folders = collections.Counter(job.run_dir for job in jobs)
     for job in jobs:

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-import a2cer  # noqa: F401  (imported first: it limits BLAS to one thread before NumPy loads)
+import a2cer  # noqa: F401  (imported first: it sets the BLAS threads before NumPy loads)
 import runs
 
 
@@ -20,7 +20,7 @@ def scratch_working_folder(tmp_path_factory):
 
 @pytest.fixture(autouse=True)
 def blas_threads_restored():
-    """A run sets the process's BLAS threads (``a2cer.start_run``: two for Atari); the next test has again those
+    """A run sets the process's BLAS threads (``a2cer.build``: two for Atari); the next test has again those
     that a2cer set as it loaded, in OpenBLAS and in OPENBLAS_NUM_THREADS (which a subprocess inherits)."""
     threads = os.environ["OPENBLAS_NUM_THREADS"]
     yield

@@ -2,6 +2,9 @@
 
 import importlib.util
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ import envs as envs_module
 import runs
 from envs import Envs, InputError
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 needs_ale = pytest.mark.skipif(
     importlib.util.find_spec("ale_py") is None or importlib.util.find_spec("cv2") is None,
     reason="ale-py or opencv is not installed (pip install -r requirements-atari.txt)",
@@ -104,22 +108,50 @@ def test_atari_trains_with_image_replay(tmp_path, capsys):
         assert data["param/trunk.0.W"].shape == (8, 8, 4, 32)
 
 
+def train_small(env_id: str, logdir, given: str | None, monkeypatch, **overrides) -> int:
+    """A few steps of ``env_id`` in ``logdir`` with OPENBLAS_NUM_THREADS ``given`` as a2cer loaded (None: unset).
+    -> the BLAS threads in use after it, which config.json must record."""
+    monkeypatch.setattr(a2cer, "BLAS_THREADS", given)
+    small = dict(nenvs=2, nsteps=2, total_steps=4, workers=False, quiet=True)
+    a2cer.train(a2cer.preset_config(env_id, logdir=str(logdir), **{**small, **overrides}))
+    threads = runs.blas_function("openblas_get_num_threads")()
+    assert json.loads((logdir / "config.json").read_text())["blas_threads"]["OPENBLAS_NUM_THREADS"] == str(threads)
+    return threads
+
+
+needs_openblas = pytest.mark.skipif(runs.blas_function("openblas_get_num_threads") is None, reason="not OpenBLAS")
+
+
 @needs_ale
+@needs_openblas
 def test_atari_trains_with_two_blas_threads_and_an_mlp_with_one_unless_a_count_is_given(tmp_path, monkeypatch):
     # The CNN's products take the core the emulator workers leave idle (bench.py: Pong A2C 1.2x, replay 1.4x); an
     # MLP's small ones are faster on one. config.json records the count in use, which a resume must repeat.
-    threads_in_use = runs.blas_function("openblas_get_num_threads")
-    if threads_in_use is None:
-        pytest.skip("NumPy's BLAS is not OpenBLAS")
-    for given, env_id, expected in ((None, "PongNoFrameskip-v4", 2), (None, "CartPole-v1", 1),
-                                    ("1", "PongNoFrameskip-v4", 1), ("3", "CartPole-v1", 3)):  # fmt: skip
-        monkeypatch.setattr(a2cer, "BLAS_THREADS", given)  # OPENBLAS_NUM_THREADS as a2cer loaded: unset, or a count
-        logdir = tmp_path / f"{env_id}-{given}"
-        small = dict(nenvs=2, nsteps=2, total_steps=4, workers=False, quiet=True)
-        a2cer.train(a2cer.preset_config(env_id, logdir=str(logdir), **small))
-        assert threads_in_use() == expected, (given, env_id)
-        recorded = json.loads((logdir / "config.json").read_text())["blas_threads"]["OPENBLAS_NUM_THREADS"]
-        assert recorded == str(expected), (given, env_id)
+    pong, cartpole = "PongNoFrameskip-v4", "CartPole-v1"
+    for given, env_id, expected in ((None, pong, 2), (None, cartpole, 1), ("abc", pong, 2), ("1", pong, 1),
+                                    (" 3", cartpole, 3), ("0", cartpole, 1)):  # fmt: skip
+        assert train_small(env_id, tmp_path / f"{env_id}-{given}", given, monkeypatch) == expected, (given, env_id)
+
+
+@needs_ale
+@needs_openblas
+@pytest.mark.parametrize("env_id, first", [("PongNoFrameskip-v4", "1"), ("CartPole-v1", "2")])
+def test_a_resume_keeps_the_blas_threads_its_run_had_unless_a_count_is_given(tmp_path, monkeypatch, env_id, first):
+    # A Pong run of one thread (sweep.py's, or an older one) resumed without a count took two, which round otherwise.
+    logdir = tmp_path / "run"
+    train_small(env_id, logdir, first, monkeypatch)
+    assert train_small(env_id, logdir, None, monkeypatch, total_steps=8, resume=True) == int(first)
+    assert train_small(env_id, logdir, "3", monkeypatch, total_steps=12, resume=True) == 3
+
+
+@needs_ale
+def test_the_command_line_trains_atari_with_two_blas_threads_when_none_are_given(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}  # a2cer.py sees no count
+    cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), "--env", "PongNoFrameskip-v4", "--nenvs", "2"]
+    cmd += ["--nsteps", "2", "--total-steps", "4", "--quiet", "--logdir", str(tmp_path / "run")]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["blas_threads"]["OPENBLAS_NUM_THREADS"] == "2"
 
 
 def noop_game(fire_reset: bool, steps: int) -> tuple[int, list]:

@@ -2,6 +2,7 @@
 
 import pathlib
 import re
+import types
 
 import numpy as np
 import pytest
@@ -106,6 +107,16 @@ def test_conv2d_forward_and_gradients(seed, k, stride):
     check_layer(layer, x, rng, f"Conv2d k{k} s{stride} x{x.shape}")
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_image_pixels_enter_the_network_as_converted_then_scaled_bit_for_bit(dtype):
+    # ActorCritic.input converts and scales in one pass; the recorded runs converted first, then multiplied. A scale
+    # computed in float64 and rounded after would change 126 of the 256 values in float32.
+    pixels = np.arange(256, dtype=np.uint8).reshape(4, 4, 4, 4)  # every value, as (B, H, W, C)
+    images = types.SimpleNamespace(images=True, dtype=np.dtype(dtype))
+    x = nets.ActorCritic.input(images, pixels)
+    assert x.dtype == dtype and x.tobytes() == (pixels.astype(dtype) * dtype(1.0 / 255.0)).tobytes()
+
+
 def test_conv2d_input_gradient_over_more_observations_than_one_col2im_block():
     """col2im adds 16 observations at a time: 35 are two whole blocks and a part, with overlapping windows."""
     rng = np.random.default_rng(3)
@@ -187,12 +198,13 @@ def test_joined_acting_passes_are_the_forward_pass_over_their_rows(images, arch)
 
 @pytest.mark.skipif(runs.blas_core() != "SkylakeX", reason="the recorded runs' BLAS kernels")
 @pytest.mark.parametrize("images", [True, False])
-@pytest.mark.parametrize("blas_threads", ["1", "2"])  # 2: Atari's default (a2cer.start_run)
+@pytest.mark.parametrize("blas_threads", ["1", "2"])  # 2: Atari's default (a2cer.build)
 def test_joined_passes_are_a_second_pass_bit_for_bit_with_the_recorded_runs_kernels(images, blas_threads):
-    """With OpenBLAS's SkylakeX kernels, float32 and 16 threads (the recorded runs'), the join gives the bits of a
+    """With OpenBLAS's SkylakeX kernels, float32 and 16 envs (the recorded runs'), the join gives the bits of a
     second pass: reusing the passes left those runs as they were. Fails where the products round a row otherwise
     at 16 and 80 rows (another OpenBLAS, other kernels), where the recorded runs would no longer repeat."""
     runs.use_blas_threads(blas_threads)  # the next test has a2cer's count again (conftest)
+    assert runs.blas_function("openblas_get_num_threads")() == int(blas_threads)
     rng = np.random.default_rng(5)
     n, t, shape = 16, 5, ((84, 84, 4) if images else 4)  # the Pong and CartPole networks (the rounding is the shapes')
     model = nets.ActorCritic(shape, "discrete", 6, rng, hidden=(512,) if images else (64, 64), arch="shared",

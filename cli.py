@@ -392,15 +392,17 @@ def end_message(
     'done: 160 steps (0 s); no episode has finished yet: give more --total-steps'
     >>> end_message(800, "0 s", 7, 21.3, 475.0, None)
     'done: 800 steps (0 s); mean return of the 7 episodes so far 21.3 (the metric needs 100)'
+    >>> end_message(800, "0 s", 7, 21.3, 475.0, None, "SIGINT")
+    'stopped by SIGINT at step 800 (0 s): checkpoint written, logs flushed; mean return of the 7 episodes so far 21.3'
     """
+    so_far = f"mean return of the {count} episodes so far {mean:.1f}" if mean is not None and count < 100 else ""
     if signal_name:
         head = f"stopped by {signal_name} at step {step:,} ({wall}): checkpoint written, logs flushed"
-        return head if mean is None else f"{head}; running mean {mean:.1f}"
+        return head if mean is None else f"{head}; {so_far or f'running mean {mean:.1f}'}"
     if mean is None:
         return f"done: {step:,} steps ({wall}); no episode has finished yet: give more --total-steps"
-    if count < 100:
-        so_far = f"mean return of the {count} episodes so far {mean:.1f} (the metric needs 100)"
-        return f"done: {step:,} steps ({wall}); {so_far}"
+    if so_far:
+        return f"done: {step:,} steps ({wall}); {so_far} (the metric needs 100)"
     at = f"at step {step:,} ({wall})"
     if threshold is None:
         return f"done: running mean of the last 100 episodes {mean:.1f} {at}"

@@ -321,7 +321,7 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
 
 
 def build(config: Config, rng: np.random.Generator, training: bool = True) -> tuple[Envs, nets.ActorCritic]:
-    """The vector env and the network for ``config``."""
+    """The vector env and the network for ``config``, and its BLAS threads (``runs.training_blas_threads``)."""
     runs.use_blas_threads(runs.training_blas_threads(config, BLAS_THREADS))  # Atari's CNN: two; a resume: as before
     workers = training and bool(config.workers)  # evaluation and recording step in this process
     envs = Envs(

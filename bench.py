@@ -195,11 +195,12 @@ def print_cnn(batch: int, rows: list[dict]) -> None:
 
 
 def print_table(results: list[dict]) -> None:
-    print(f"{'env':<20}{'raw steps/s':>12}{'A2C':>10}{'ratio':>7}{'replay':>10}{'ratio':>7}{'peak MB':>9}{'growth':>8}")
+    head = f"{'env':<20}{'raw steps/s':>12}{'A2C':>10}{'/ raw':>7}{'replay':>10}{'/ raw':>7}{'peak MB':>9}"
+    print(f"{head}{'growth MB':>11}")  # growth: from the middle to the end of a replay run
     for r in results:
         print(
             f"{r['env']:<20}{r['raw_sps']:>12,.0f}{r['a2c_sps']:>10,.0f}{r['a2c_ratio']:>7.2f}"
-            f"{r['replay_sps']:>10,.0f}{r['replay_ratio']:>7.2f}{r['peak_rss_mb']:>9.0f}{r['rss_growth_mb']:>8.1f}"
+            f"{r['replay_sps']:>10,.0f}{r['replay_ratio']:>7.2f}{r['peak_rss_mb']:>9.0f}{r['rss_growth_mb']:>11.1f}"
         )
     for r in results:
         if r["frames_per_step"] > 1:

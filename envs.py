@@ -70,15 +70,18 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     try:
         return gym.spec(env_id)
     except gym.error.Error:
-        close = difflib.get_close_matches(env_id, makeable_ids(), n=4, cutoff=0.75)
-        if ale_py is None and not close and ATARI_ID.match(env_id):
+        makeable = makeable_ids()
+        close = difflib.get_close_matches(env_id, makeable, n=4, cutoff=0.75)
+        if (game := ATARI_ID.match(env_id)) and f"{game[2]}NoFrameskip-v4" in makeable:  # the presets' kind of id
+            close = [f"{game[2]}NoFrameskip-v4", *(i for i in close if i != f"{game[2]}NoFrameskip-v4")][:4]
+        if ale_py is None and not close and game:
             raise InputError(f"{env_id} looks like an Atari game: pip install -r requirements-atari.txt") from None
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
         raise InputError(f"unknown environment id {env_id!r}{hint}") from None
 
 
-ATARI_ID = re.compile(r"^(ALE/)?[A-Z][A-Za-z]+(NoFrameskip|Deterministic)?-v[045]$")
-"""Atari ids as ale-py registers them (PongNoFrameskip-v4, Breakout-v4, ALE/Pong-v5)."""
+ATARI_ID = re.compile(r"^(ALE/)?([A-Z][A-Za-z]+?)(NoFrameskip|Deterministic)?-v[045]$")
+"""Atari ids as ale-py registers them (PongNoFrameskip-v4, Breakout-v4, ALE/Pong-v5); group 2 is the game."""
 
 
 OPTIONAL_MODULES = {"jax": "jax", "box2d": "Box2D"}

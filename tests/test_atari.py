@@ -35,6 +35,14 @@ def test_an_atari_id_without_ale_says_what_to_install(monkeypatch, env_id):
         envs_module.check_env_id(env_id)
 
 
+@needs_ale
+@pytest.mark.parametrize("typed", ["Pong-v5", "PongNoFrameskip-v5", "ALE/PongNoFrameskip-v4"])
+def test_a_mistyped_atari_id_suggests_the_noframeskip_v4_id_first(typed):
+    # Pong-v5 suggested Pong-v4, Pong-v0, ALE/Pong-v5: ids without a preset (and, for v5, with sticky actions).
+    with pytest.raises(InputError, match=r"did you mean PongNoFrameskip-v4[,?]"):
+        envs_module.check_env_id(typed)
+
+
 def test_env_suggestions_are_ids_this_installation_can_make():
     with pytest.raises(InputError) as error:
         envs_module.check_env_id("CartPol-v1")

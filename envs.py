@@ -72,8 +72,10 @@ def check_env_id(env_id: str) -> gym.envs.registration.EnvSpec:
     except gym.error.Error:
         makeable = makeable_ids()
         close = difflib.get_close_matches(env_id, makeable, n=4, cutoff=0.75)
-        if (game := ATARI_ID.match(env_id)) and f"{game[2]}NoFrameskip-v4" in makeable:  # the presets' kind of id
-            close = [f"{game[2]}NoFrameskip-v4", *(i for i in close if i != f"{game[2]}NoFrameskip-v4")][:4]
+        game = ATARI_ID.match(env_id)
+        preferred = f"{game[2]}NoFrameskip-v4" if game else None  # the presets' kind of Atari id, first
+        if preferred in makeable:
+            close = [preferred, *(i for i in close if i != preferred)][:4]
         if ale_py is None and not close and game:
             raise InputError(f"{env_id} looks like an Atari game: pip install -r requirements-atari.txt") from None
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"

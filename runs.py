@@ -111,11 +111,10 @@ def training_blas_threads(config, given: str | None) -> str:
     the count a resumed run had (its config.json: the seeds repeat with it), else ``default_blas_threads``."""
     if count := thread_count(given):
         return count
-    if config.resume:
-        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, AttributeError):
-            with open(os.path.join(config.logdir, "config.json")) as f:
-                if count := thread_count(json.load(f)["blas_threads"]["OPENBLAS_NUM_THREADS"]):
-                    return count
+    parts = earlier_parts(os.path.join(config.logdir, "config.json")) if config.resume else []
+    with contextlib.suppress(KeyError, TypeError, AttributeError):  # a part with no count recorded (or by hand)
+        if parts and (count := thread_count(parts[-1]["blas_threads"]["OPENBLAS_NUM_THREADS"])):
+            return count
     return default_blas_threads(config.env)
 
 

@@ -18,6 +18,8 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Literal
 
@@ -25,6 +27,25 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 LOG_2PI = float(np.log(2.0 * np.pi))
+
+COPY_THREADS = 1
+"""Threads of Conv2d's im2col and col2im copies, which the BLAS does not run: ``runs.use_blas_threads`` sets as many
+as the matrix products run in. The numbers are the same for any count (``over_batch``)."""
+_copy_pool = ThreadPoolExecutor(thread_name_prefix="nets-copy")  # no thread starts before the first use
+
+
+def over_batch(fn: Callable[[slice], None], batch: int) -> None:
+    """``fn(part)`` for ``COPY_THREADS`` contiguous parts of ``range(batch)`` at once, each in its own thread (NumPy's
+    copies and additions release the GIL, so the parts run on as many cores). The plain form is ``fn(slice(0,
+    batch))``; the results are the same bit for bit when ``fn`` computes each observation's numbers on its own."""
+    n = min(COPY_THREADS, max(batch, 1))  # no empty part
+    parts = [slice(batch * i // n, batch * (i + 1) // n) for i in range(n)]
+    others = [_copy_pool.submit(fn, part) for part in parts[1:]]
+    try:
+        fn(parts[0])  # the first part in this thread
+    finally:  # every part done before the arrays are used; then an error of another thread is raised
+        for other in wait(others).done:
+            other.result()
 
 
 def orthogonal(shape: tuple[int, int], gain: float, rng: np.random.Generator) -> np.ndarray:
@@ -109,7 +130,8 @@ class Conv2d:
     the matrix for dW, and for dx adds dout W^T back onto every input position a window covered
     (col2im, one strided slice per kernel offset, 16 observations at a time so that their part of dx stays
     in cache: the same sums in the same order); ``input_grad=False`` skips dx (the first layer, whose input is
-    the observation). Orthogonal init on the (k k C, F) matrix, as in baselines.
+    the observation). im2col and col2im run on parts of the batch in ``COPY_THREADS`` threads at once (``over_batch``),
+    as the products in the BLAS threads. Orthogonal init on the (k k C, F) matrix, as in baselines.
     """
 
     def __init__(
@@ -123,28 +145,35 @@ class Conv2d:
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         k, s = self.k, self.stride
-        windows = sliding_window_view(x, (k, k), axis=(1, 2))[:, ::s, ::s]  # (B, H', W', C, k, k), a view
+        windows = sliding_window_view(x, (k, k), axis=(1, 2))[:, ::s, ::s].transpose(0, 1, 2, 4, 5, 3)  # a view
         self.x_shape = x.shape[1:]  # (H, W, C): no batch (ActorCritic.join_passes)
-        self.cols = windows.transpose(0, 1, 2, 4, 5, 3).reshape(-1, k * k * x.shape[3])  # (B H' W', k k C) copy
-        out = self.cols @ self.params["W"].reshape(self.cols.shape[1], -1) + self.params["b"]  # (B H' W', F)
+        cols = np.empty(windows.shape, dtype=x.dtype)  # (B, H', W', k, k, C); im2col: windows.reshape(-1, k k C)
+        over_batch(lambda part: np.copyto(cols[part], windows[part]), len(x))
+        self.cols = cols.reshape(-1, k * k * x.shape[3])  # (B H' W', k k C)
+        out = self.cols @ self.params["W"].reshape(self.cols.shape[1], -1)  # (B H' W', F)
+        np.add(out, self.params["b"], out=out)  # + b, without a second array
         return out.reshape(*windows.shape[:3], -1)
 
     def backward(self, dout: np.ndarray) -> np.ndarray | None:
-        k, s = self.k, self.stride
         d_out = dout.reshape(-1, dout.shape[3])  # (B H' W', F)
         np.matmul(self.cols.T, d_out, out=self.grads["W"].reshape(self.cols.shape[1], -1))  # (k k C, F)
         np.sum(d_out, axis=0, out=self.grads["b"])
         if not self.input_grad:
             return None
-        (b, h_out, w_out, _), c = dout.shape, self.x_shape[2]
+        (b, h_out, w_out, _), c, k = dout.shape, self.x_shape[2], self.k
         d_cols = (d_out @ self.params["W"].reshape(self.cols.shape[1], -1).T).reshape(b, h_out, w_out, k, k, c)
-        dx, block = np.zeros((b, *self.x_shape), dtype=dout.dtype), 16  # col2im, 16 observations at a time (docstring)
-        for first in range(0, b, block):
+        dx = np.zeros((b, *self.x_shape), dtype=dout.dtype)
+        over_batch(lambda part: self.col2im(dx[part], d_cols[part]), b)
+        return dx
+
+    def col2im(self, dx: np.ndarray, d_cols: np.ndarray, block: int = 16) -> None:
+        """dx (B, H, W, C) += each window's gradient d_cols (B, H', W', k, k, C) where it was taken, by blocks."""
+        k, s, (h_out, w_out) = self.k, self.stride, d_cols.shape[1:3]
+        for first in range(0, len(dx), block):
             dx_b, d_b = dx[first : first + block], d_cols[first : first + block]  # views
             for i in range(k):  # window offset (i, j) of output (h, w) is input (h s + i, w s + j)
                 for j in range(k):
                     dx_b[:, i : i + s * (h_out - 1) + 1 : s, j : j + s * (w_out - 1) + 1 : s] += d_b[:, :, :, i, j]
-        return dx
 
 
 class Flatten:
@@ -567,7 +596,4 @@ class RMSProp:
             g, v = grads[k], self.state[k]
             v *= self.alpha
             v += (1.0 - self.alpha) * g * g
-            if self.tf_like:
-                p -= self.lr * g / np.sqrt(v + self.eps)
-            else:
-                p -= self.lr * g / (np.sqrt(v) + self.eps)
+            p -= self.lr * g / (np.sqrt(v + self.eps) if self.tf_like else np.sqrt(v) + self.eps)

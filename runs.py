@@ -121,11 +121,13 @@ def training_blas_threads(config, given: str | None) -> str:
 def use_blas_threads(threads: str) -> None:
     """Run NumPy's OpenBLAS with ``threads`` (a count) from now on, and write the count it runs with (it caps it at
     its limit) into OPENBLAS_NUM_THREADS, which config.json records and a resume command repeats (OpenBLAS reads
-    the variable only as it loads). Nothing for another BLAS, or a value that is no count."""
+    the variable only as it loads). The Atari CNN's im2col and col2im copies run in as many threads
+    (``nets.COPY_THREADS``). Nothing for another BLAS, or a value that is no count."""
     set_num_threads, count = blas_function("openblas_set_num_threads"), thread_count(threads)
     if set_num_threads is not None and count is not None:
         set_num_threads(int(count))
         os.environ["OPENBLAS_NUM_THREADS"] = str(blas_function("openblas_get_num_threads")())
+        nets.COPY_THREADS = int(os.environ["OPENBLAS_NUM_THREADS"])
 
 
 def keep_freed_memory() -> bool:

@@ -12,6 +12,7 @@ import pytest
 import a2cer
 import cli
 import envs as envs_module
+import nets
 import runs
 from envs import Envs, InputError
 
@@ -123,6 +124,7 @@ def train_small(env_id: str, logdir, given: str | None, monkeypatch, **overrides
     small = dict(nenvs=2, nsteps=2, total_steps=4, workers=False, quiet=True)
     a2cer.train(a2cer.preset_config(env_id, logdir=str(logdir), **{**small, **overrides}))
     threads = runs.blas_function("openblas_get_num_threads")()
+    assert nets.COPY_THREADS == threads  # the CNN's im2col and col2im copies run in as many threads
     assert json.loads((logdir / "config.json").read_text())["blas_threads"]["OPENBLAS_NUM_THREADS"] == str(threads)
     return threads
 

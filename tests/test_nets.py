@@ -2,6 +2,7 @@
 
 import pathlib
 import re
+import time
 import types
 
 import numpy as np
@@ -122,6 +123,42 @@ def test_conv2d_input_gradient_over_more_observations_than_one_col2im_block():
     rng = np.random.default_rng(3)
     layer = nets.Conv2d(2, 3, 3, 2, 1.0, rng)
     check_layer(layer, rng.standard_normal((35, 7, 7, 2)), rng, "Conv2d k3 s2 over 35 observations")
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+@pytest.mark.parametrize("batch", [1, 2, 35])  # fewer observations than threads; parts of two and three blocks
+def test_conv2d_copies_in_threads_give_the_bits_of_one(monkeypatch, threads, batch):
+    """over_batch: im2col and col2im on parts of the batch at once are the one-thread computation bit for bit. Bugs
+    caught: parts that overlap (windows copied or added twice), a part left out, a part not waited for."""
+    rng = np.random.default_rng(6)
+    layer = nets.Conv2d(3, 4, 4, 2, 1.0, rng, np.float32)
+    x, results = rng.standard_normal((batch, 12, 10, 3)).astype(np.float32), []
+    dout = rng.standard_normal((batch, 5, 4, 4)).astype(np.float32)
+    for count in (1, threads):
+        monkeypatch.setattr(nets, "COPY_THREADS", count)
+        out, dx = layer.forward(x), layer.backward(dout)
+        results.append([out, dx, layer.cols, layer.grads["W"].copy()])
+    for one, several in zip(*results, strict=True):
+        assert one.tobytes() == several.tobytes()
+
+
+def test_over_batch_raises_an_error_of_a_part_once_every_part_is_done(monkeypatch):
+    """An error leaves no thread writing into the arrays: the parts still running are waited for, then it is raised
+    (this thread's part, or another thread's)."""
+    monkeypatch.setattr(nets, "COPY_THREADS", 3)
+    done = []
+
+    def part(rows: slice, failing: int) -> None:
+        if rows.start == failing:
+            raise ValueError(f"part {rows.start}")
+        time.sleep(0.05)
+        done.append(rows.start)
+
+    for failing, others in ((0, [3, 6]), (3, [0, 6])):  # this thread's part, another thread's
+        done.clear()
+        with pytest.raises(ValueError, match=f"part {failing}"):
+            nets.over_batch(lambda rows: part(rows, failing), 9)  # noqa: B023
+        assert sorted(done) == others
 
 
 def test_flatten_and_cnn_gradients():

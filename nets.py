@@ -19,7 +19,7 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor, wait
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal
 
@@ -29,23 +29,23 @@ from numpy.lib.stride_tricks import sliding_window_view
 LOG_2PI = float(np.log(2.0 * np.pi))
 
 COPY_THREADS = 1
-"""Threads of Conv2d's im2col and col2im copies, which the BLAS does not run: ``runs.use_blas_threads`` sets as many
-as the matrix products run in. The numbers are the same for any count (``over_batch``)."""
-_copy_pool = ThreadPoolExecutor(thread_name_prefix="nets-copy")  # no thread starts before the first use
+"""Threads of Conv2d's im2col copy and col2im's additions, which the BLAS does not run: ``runs.use_blas_threads`` sets
+as many as the matrix products run in. The numbers are the same for any count (``over_batch``)."""
 
 
 def over_batch(fn: Callable[[slice], None], batch: int) -> None:
-    """``fn(part)`` for ``COPY_THREADS`` contiguous parts of ``range(batch)`` at once, each in its own thread (NumPy's
-    copies and additions release the GIL, so the parts run on as many cores). The plain form is ``fn(slice(0,
-    batch))``; the results are the same bit for bit when ``fn`` computes each observation's numbers on its own."""
-    n = min(COPY_THREADS, max(batch, 1))  # no empty part
+    """``fn(part)`` for up to ``COPY_THREADS`` contiguous parts of ``range(batch)`` at once, the first in this thread,
+    each other one in a thread of its own (NumPy's copies and additions release the GIL). The plain form: ``fn(slice(0,
+    batch))``, the same bits when ``fn`` computes each observation alone. Errors: once all parts are done, in order."""
+    n = min(COPY_THREADS, batch // 32)  # parts of 32 observations at least: at 16 a thread costs more than it saves
+    if n < 2:
+        return fn(slice(0, batch))
     parts = [slice(batch * i // n, batch * (i + 1) // n) for i in range(n)]
-    others = [_copy_pool.submit(fn, part) for part in parts[1:]]
-    try:
-        fn(parts[0])  # the first part in this thread
-    finally:  # every part done before the arrays are used; then an error of another thread is raised
-        for other in wait(others).done:
-            other.result()
+    with ThreadPoolExecutor(n - 1, thread_name_prefix="nets-copy") as pool:  # done with the call: no thread is left
+        others = [pool.submit(fn, part) for part in parts[1:]]
+        fn(parts[0])
+    for other in others:
+        other.result()
 
 
 def orthogonal(shape: tuple[int, int], gain: float, rng: np.random.Generator) -> np.ndarray:
@@ -131,7 +131,7 @@ class Conv2d:
     (col2im, one strided slice per kernel offset, 16 observations at a time so that their part of dx stays
     in cache: the same sums in the same order); ``input_grad=False`` skips dx (the first layer, whose input is
     the observation). im2col and col2im run on parts of the batch in ``COPY_THREADS`` threads at once (``over_batch``),
-    as the products in the BLAS threads. Orthogonal init on the (k k C, F) matrix, as in baselines.
+    as the matrix products run in the BLAS threads. Orthogonal init on the (k k C, F) matrix, as in baselines.
     """
 
     def __init__(
@@ -596,4 +596,5 @@ class RMSProp:
             g, v = grads[k], self.state[k]
             v *= self.alpha
             v += (1.0 - self.alpha) * g * g
-            p -= self.lr * g / (np.sqrt(v + self.eps) if self.tf_like else np.sqrt(v) + self.eps)
+            denominator = np.sqrt(v + self.eps) if self.tf_like else np.sqrt(v) + self.eps
+            p -= self.lr * g / denominator

@@ -2,6 +2,7 @@
 
 import pathlib
 import re
+import threading
 import time
 import types
 
@@ -126,10 +127,10 @@ def test_conv2d_input_gradient_over_more_observations_than_one_col2im_block():
 
 
 @pytest.mark.parametrize("threads", [2, 3])
-@pytest.mark.parametrize("batch", [1, 2, 35])  # fewer observations than threads; parts of two and three blocks
+@pytest.mark.parametrize("batch", [64, 67, 100])  # parts of 32-34 observations: two col2im blocks and a part each
 def test_conv2d_copies_in_threads_give_the_bits_of_one(monkeypatch, threads, batch):
     """over_batch: im2col and col2im on parts of the batch at once are the one-thread computation bit for bit. Bugs
-    caught: parts that overlap (windows copied or added twice), a part left out, a part not waited for."""
+    caught: parts that overlap (windows added twice by col2im), a part left out, a part not waited for."""
     rng = np.random.default_rng(6)
     layer = nets.Conv2d(3, 4, 4, 2, 1.0, rng, np.float32)
     x, results = rng.standard_normal((batch, 12, 10, 3)).astype(np.float32), []
@@ -142,23 +143,32 @@ def test_conv2d_copies_in_threads_give_the_bits_of_one(monkeypatch, threads, bat
         assert one.tobytes() == several.tobytes()
 
 
-def test_over_batch_raises_an_error_of_a_part_once_every_part_is_done(monkeypatch):
-    """An error leaves no thread writing into the arrays: the parts still running are waited for, then it is raised
-    (this thread's part, or another thread's)."""
+def test_over_batch_parts_and_errors(monkeypatch):
+    """Parts of 32 observations at least, one in this thread; every part done before an error is raised, the first
+    failing part's (this thread's, else in order); no thread left once a call returns (a forked env worker would
+    inherit none)."""
     monkeypatch.setattr(nets, "COPY_THREADS", 3)
-    done = []
+    done, threads = [], set()
 
-    def part(rows: slice, failing: int) -> None:
-        if rows.start == failing:
+    def part(rows: slice, failing: tuple[int, ...] = ()) -> None:
+        threads.add(threading.current_thread().name)
+        if rows.start in failing:
             raise ValueError(f"part {rows.start}")
         time.sleep(0.05)
-        done.append(rows.start)
+        done.append((rows.start, rows.stop))
 
-    for failing, others in ((0, [3, 6]), (3, [0, 6])):  # this thread's part, another thread's
+    for batch, parts in ((63, [(0, 63)]), (64, [(0, 32), (32, 64)]), (100, [(0, 33), (33, 66), (66, 100)])):
         done.clear()
-        with pytest.raises(ValueError, match=f"part {failing}"):
-            nets.over_batch(lambda rows: part(rows, failing), 9)  # noqa: B023
-        assert sorted(done) == others
+        threads.clear()
+        nets.over_batch(part, batch)
+        assert sorted(done) == parts and len(threads) == len(parts)
+    for failing, raised, rest in (((0,), 0, [(33, 66), (66, 100)]), ((33,), 33, [(0, 33), (66, 100)]),
+                                  ((0, 66), 0, [(33, 66)]), ((33, 66), 33, [(0, 33)])):  # fmt: skip
+        done.clear()
+        with pytest.raises(ValueError, match=f"part {raised}"):
+            nets.over_batch(lambda rows: part(rows, failing), 100)  # noqa: B023
+        assert sorted(done) == rest
+    assert not [t for t in threading.enumerate() if t.name.startswith("nets-copy")]
 
 
 def test_flatten_and_cnn_gradients():

@@ -258,4 +258,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # Ctrl-C: one line, no traceback; envs.kill_workers ends the emulator workers
+        print("bench.py: interrupted", file=sys.stderr)
+        sys.exit(130)

@@ -29,7 +29,9 @@ Example:
 
 from __future__ import annotations
 
+import atexit
 import difflib
+import functools
 import importlib.util
 import re
 import signal
@@ -196,6 +198,15 @@ def make_vector_env(
             signal.signal(sig, handler)
 
 
+def kill_workers(vector_env: gym.vector.VectorEnv) -> None:
+    """At exit, the worker processes of a vector env never closed (``Envs`` registers it): they ignore SIGTERM, so
+    multiprocessing would wait for them forever, and a step cut short (a Ctrl-C) leaves Gymnasium's own close waiting
+    for results already taken. Killed, they end at once; the env counts as closed (its ``__del__`` does nothing)."""
+    for process in getattr(vector_env, "processes", ()):
+        process.kill()
+    vector_env.closed = True
+
+
 class RunningMeanStd:
     """Running mean and variance of a stream of batches (Chan et al.'s parallel update).
 
@@ -260,6 +271,9 @@ class Envs:
     ):
         self.env_id = env_id
         self.env = make_vector_env(env_id, num_envs, workers, fire_reset)
+        self.at_exit = functools.partial(kill_workers, self.env)  # for an Envs never closed (an error, a Ctrl-C)
+        if workers:
+            atexit.register(self.at_exit)
         if (mode := self.env.metadata.get("autoreset_mode")) != gym.vector.AutoresetMode.NEXT_STEP:
             self.env.close()  # step() reads a NEXT_STEP reset row after every episode end (module docstring)
             raise InputError(f"{env_id}'s vector env autoresets in mode {mode}; the trainer needs NEXT_STEP")
@@ -387,3 +401,4 @@ class Envs:
 
     def close(self) -> None:
         self.env.close()
+        atexit.unregister(self.at_exit)  # closed: nothing left to do at exit

@@ -3,8 +3,10 @@
 import importlib.util
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -194,3 +196,23 @@ def test_fire_reset_needs_an_atari_game_with_a_fire_action():
     assert a2cer.preset_config("BeamRiderNoFrameskip-v4").fire_reset
     assert not a2cer.preset_config("PongNoFrameskip-v4").fire_reset
     assert not cli.config_from_dict(a2cer.Config, {"env": "PongNoFrameskip-v4"}).fire_reset  # runs made before the flag
+
+
+@needs_ale
+def test_a_ctrl_c_ends_bench_py_and_its_emulator_workers(tmp_path):
+    """A Ctrl-C (SIGINT to the process group) during bench.py's Pong runs: one line and exit 130. bench.py has no
+    stop handler, so its vector envs are never closed: the workers, which ignore SIGINT and SIGTERM, kept the process
+    from ending (envs.kill_workers)."""
+    cmd = [sys.executable, os.path.join(ROOT, "bench.py"), "--env", "PongNoFrameskip-v4", "--nenvs", "2"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stderr=subprocess.PIPE, text=True, process_group=0)
+    children = f"/proc/{proc.pid}/task/{proc.pid}/children"
+    deadline = time.monotonic() + 60
+    while len(open(children).read().split()) < 6 and time.monotonic() < deadline:  # 3 vector envs x 2 workers
+        time.sleep(0.1)
+    time.sleep(1.0)  # into the measurements
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "bench.py: interrupted", err

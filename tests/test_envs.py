@@ -1,5 +1,11 @@
 """envs.py: observation normalisation and return-based reward scaling, against formulas written out."""
 
+import gc
+import os
+import subprocess
+import sys
+import weakref
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -78,3 +84,28 @@ def test_a_vector_env_that_does_not_autoreset_next_step_is_refused_and_closed(mo
     with pytest.raises(envs.InputError, match="the trainer needs NEXT_STEP"):
         Envs("CartPole-v1", 2, seed=0)
     assert made and made[0].closed
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.mark.parametrize("cut_short", [False, True])
+def test_a_process_whose_worker_envs_were_never_closed_still_ends(cut_short):
+    """The workers ignore SIGTERM (the trainer checkpoints, then closes them): an Envs left open by an error or a
+    Ctrl-C (bench.py has no stop handler) made multiprocessing wait for them at exit forever; and a step cut short
+    (its results partly taken) made Gymnasium's own close wait for the rest forever. envs.kill_workers ends them."""
+    code = "import numpy as np; from envs import Envs; e = Envs('CartPole-v1', 2, seed=0, workers=True); e.reset()"
+    if cut_short:  # a step sent to the workers, one result taken, as when a Ctrl-C lands in step_wait
+        code += "; e.env.step_async(np.zeros(2, dtype=np.int64)); e.env.parent_pipes[0].recv()"
+    out = subprocess.run([sys.executable, "-c", code + "; raise SystemExit(3)"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=20)  # fmt: skip
+    assert out.returncode == 3, out.stderr
+
+
+def test_a_closed_envs_leaves_nothing_for_the_exit():
+    vector_env = Envs("CartPole-v1", 2, seed=0, workers=True)
+    vector_env.close()
+    alive = weakref.ref(vector_env.env)
+    del vector_env
+    gc.collect()
+    assert alive() is None  # the exit hook (which held the vector env) is gone with the close

@@ -418,4 +418,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # Ctrl-C reaches the runs too: each local one has stopped with a checkpoint (run_local)
+        print("sweep.py: interrupted; the same command goes on with the runs not finished", file=sys.stderr)
+        sys.exit(130)

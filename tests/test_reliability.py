@@ -288,6 +288,25 @@ def test_ctrl_c_with_worker_processes_checkpoints_and_exits_130(tmp_path):
         assert data["counters"][0] == json.loads((logdir / "summary.json").read_text())["steps"]
 
 
+def test_ctrl_c_on_a_sweep_stops_its_runs_checkpointed_and_exits_130_in_one_line(tmp_path):
+    cmd = [sys.executable, os.path.join(ROOT, "sweep.py"), "--out", str(tmp_path / "sweep"), "--env", "CartPole-v1",
+           "--total-steps", "5000000", "--seeds", "1", "2", "--setting", "--buffer 0"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    runs_dir = tmp_path / "sweep" / "CartPole-v1"
+    for seed in (1, 2):
+        wait_for_rows(runs_dir / f"buffer_0__seed{seed}" / "progress.csv", 1, proc)  # both training
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.strip().splitlines() == [
+        "sweep.py: interrupted; the same command goes on with the runs not finished"
+    ], err
+    for seed in (1, 2):
+        run = runs_dir / f"buffer_0__seed{seed}"
+        summary = json.loads((run / "summary.json").read_text())
+        with np.load(run / "model.npz") as data:
+            assert summary["signal"] == "SIGINT" and data["counters"][0] == summary["steps"] < 5_000_000
+
+
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])
 def test_interrupt_then_resume(tmp_path, how):
     logdir = tmp_path / "run"

@@ -30,12 +30,15 @@ Example:
 from __future__ import annotations
 
 import atexit
+import contextlib
 import difflib
 import functools
 import importlib.util
+import os
 import re
 import signal
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -174,10 +177,8 @@ def make_vector_env(
     env_id: str, num_envs: int, workers: bool = False, fire_reset: bool = False
 ) -> gym.vector.VectorEnv:
     """Gymnasium's NumPy vector env where the id has one (CartPole), a ``SyncVectorEnv`` otherwise, or
-    with ``workers`` an ``AsyncVectorEnv`` (one forked process per env, observations in shared memory).
-
-    The workers ignore SIGINT and SIGTERM (a Ctrl-C reaches the whole process group): the trainer
-    handles them, checkpoints and closes the workers itself.
+    with ``workers`` an ``AsyncVectorEnv`` (one forked process per env, observations in shared memory), made
+    inside ``signals_held`` (``Envs`` does): the workers ignore SIGINT and SIGTERM.
     """
     spec = check_env_id(env_id)
     mode = "vector_entry_point" if spec.vector_entry_point is not None else "sync"
@@ -185,23 +186,37 @@ def make_vector_env(
     if wrappers:
         kwargs["wrappers"] = wrappers
     if workers:
-        mode, kwargs["vector_kwargs"] = "async", {"context": "fork"}  # forked workers inherit SIG_IGN
-    ignored = (signal.SIGINT, signal.SIGTERM) if workers else ()
-    previous = {s: signal.signal(s, signal.SIG_IGN) for s in ignored}
+        mode, kwargs["vector_kwargs"] = "async", {"context": "fork"}  # forked workers inherit signals_held's handler
     try:
         return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, **kwargs)
     except gym.error.DependencyNotInstalled as e:
         need = "pip install -r requirements-atari.txt" if wrappers else "pip install -r requirements.txt"
         raise InputError(f"{env_id} needs a package that is not installed: {need} ({e})") from None
+
+
+@contextlib.contextmanager
+def signals_held(signals: tuple[int, ...]) -> Iterator[None]:
+    """``signals`` recorded, not acted on, inside the block, then raised: a Ctrl-C while worker processes are forked
+    is not lost. Forked inside it, the workers keep the recording handler, so they ignore the signals for good (a
+    Ctrl-C reaches the whole process group: the trainer stops, checkpoints and closes the workers itself)."""
+    held: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, _: held.append(signum)) for s in signals}
+    try:
+        yield
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for s in held:
+            signal.raise_signal(s)
 
 
-def kill_workers(vector_env: gym.vector.VectorEnv) -> None:
-    """At exit, the worker processes of a vector env never closed (``Envs`` registers it): they ignore SIGTERM, so
-    multiprocessing would wait for them forever, and a step cut short (a Ctrl-C) leaves Gymnasium's own close waiting
-    for results already taken. Killed, they end at once; the env counts as closed (its ``__del__`` does nothing)."""
+def kill_workers(vector_env: gym.vector.VectorEnv, owner: int) -> None:
+    """At exit of process ``owner``, the worker processes of a vector env never closed (``Envs`` registers it): they
+    ignore SIGTERM, so multiprocessing would wait for them forever, and a step cut short (a Ctrl-C) leaves Gymnasium's
+    own close waiting for results already taken. Killed, they end at once; the env counts as closed (its ``__del__``
+    does nothing). Nothing in a child that ``os.fork`` made and that exits: the workers are its parent's."""
+    if os.getpid() != owner:
+        return
     for process in getattr(vector_env, "processes", ()):
         process.kill()
     vector_env.closed = True
@@ -270,10 +285,11 @@ class Envs:
         fire_reset: bool = False,
     ):
         self.env_id = env_id
-        self.env = make_vector_env(env_id, num_envs, workers, fire_reset)
-        self.at_exit = functools.partial(kill_workers, self.env)  # for an Envs never closed (an error, a Ctrl-C)
-        if workers:
-            atexit.register(self.at_exit)
+        with signals_held((signal.SIGINT, signal.SIGTERM) if workers else ()):  # raised once the exit hook is set
+            self.env = make_vector_env(env_id, num_envs, workers, fire_reset)
+            self.at_exit = functools.partial(kill_workers, self.env, os.getpid())  # an Envs never closed: at exit
+            if workers:
+                atexit.register(self.at_exit)
         if (mode := self.env.metadata.get("autoreset_mode")) != gym.vector.AutoresetMode.NEXT_STEP:
             self.env.close()  # step() reads a NEXT_STEP reset row after every episode end (module docstring)
             raise InputError(f"{env_id}'s vector env autoresets in mode {mode}; the trainer needs NEXT_STEP")

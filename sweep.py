@@ -420,6 +420,7 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     try:
         sys.exit(main())
-    except KeyboardInterrupt:  # Ctrl-C reaches the runs too: each local one has stopped with a checkpoint (run_local)
-        print("sweep.py: interrupted; the same command goes on with the runs not finished", file=sys.stderr)
+    except KeyboardInterrupt:  # Ctrl-C reaches the local runs too: they stop, checkpointed once they have begun
+        print("sweep.py: interrupted; the same command finishes the rest (local runs go on from their checkpoints, "
+              "Ray runs start again)", file=sys.stderr)  # fmt: skip
         sys.exit(130)

@@ -1,5 +1,6 @@
 """Atari: the DeepMind preprocessing on a real ALE game, episodic life, reward clipping, image replay."""
 
+import contextlib
 import importlib.util
 import json
 import os
@@ -209,10 +210,11 @@ def test_a_ctrl_c_ends_bench_py_and_its_emulator_workers(tmp_path):
     deadline = time.monotonic() + 60
     while len(open(children).read().split()) < 6 and time.monotonic() < deadline:  # 3 vector envs x 2 workers
         time.sleep(0.1)
-    time.sleep(1.0)  # into the measurements
+    time.sleep(1.0)  # the warm-up
     os.killpg(proc.pid, signal.SIGINT)
     try:
         _, err = proc.communicate(timeout=30)
     finally:
-        proc.kill()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # nothing left running if it hung
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "bench.py: interrupted", err

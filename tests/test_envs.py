@@ -2,6 +2,7 @@
 
 import gc
 import os
+import signal
 import subprocess
 import sys
 import weakref
@@ -103,9 +104,28 @@ def test_a_process_whose_worker_envs_were_never_closed_still_ends(cut_short):
 
 
 def test_a_closed_envs_leaves_nothing_for_the_exit():
-    vector_env = Envs("CartPole-v1", 2, seed=0, workers=True)
-    vector_env.close()
-    alive = weakref.ref(vector_env.env)
-    del vector_env
+    two = Envs("CartPole-v1", 2, seed=0, workers=True)
+    two.close()
+    alive = weakref.ref(two.env)
+    del two
     gc.collect()
     assert alive() is None  # the exit hook (which held the vector env) is gone with the close
+
+
+def test_a_ctrl_c_while_the_workers_are_forked_is_raised_once_they_are(monkeypatch):
+    """The workers are forked with SIGINT and SIGTERM held (they ignore both for good); a Ctrl-C in that second was
+    dropped (the parent ignored it too), and a run went on to its end. Now it is raised once the exit hook is set."""
+    made, make_vec = [], gym.make_vec
+
+    def make_then_ctrl_c(*args, **kwargs):
+        made.append(make_vec(*args, **kwargs))
+        for pid in (os.getpid(), *(process.pid for process in made[-1].processes)):  # a Ctrl-C to the process group
+            os.kill(pid, signal.SIGINT)
+        return made[-1]
+
+    monkeypatch.setattr(envs.gym, "make_vec", make_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        Envs("CartPole-v1", 2, seed=0, workers=True)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler as it was
+    made[0].reset(seed=0), made[0].step(np.zeros(2, dtype=np.int64))  # the workers took the Ctrl-C and go on
+    made[0].close()

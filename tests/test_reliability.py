@@ -1,6 +1,7 @@
 """Bad input, interruptions, resume, divergence: nothing a user did or suffered costs them a run."""
 
 import collections
+import contextlib
 import json
 import multiprocessing
 import os
@@ -296,9 +297,14 @@ def test_ctrl_c_on_a_sweep_stops_its_runs_checkpointed_and_exits_130_in_one_line
     for seed in (1, 2):
         wait_for_rows(runs_dir / f"buffer_0__seed{seed}" / "progress.csv", 1, proc)  # both training
     os.killpg(proc.pid, signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+    try:
+        out, err = proc.communicate(timeout=60)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # nothing left running if it hung
     assert proc.returncode == 130 and err.strip().splitlines() == [
-        "sweep.py: interrupted; the same command goes on with the runs not finished"
+        "sweep.py: interrupted; the same command finishes the rest (local runs go on from their checkpoints, Ray runs "
+        "start again)"
     ], err
     for seed in (1, 2):
         run = runs_dir / f"buffer_0__seed{seed}"

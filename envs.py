@@ -291,23 +291,23 @@ class Envs:
             if workers:
                 atexit.register(self.at_exit)
         if (mode := self.env.metadata.get("autoreset_mode")) != gym.vector.AutoresetMode.NEXT_STEP:
-            self.env.close()  # step() reads a NEXT_STEP reset row after every episode end (module docstring)
-            raise InputError(f"{env_id}'s vector env autoresets in mode {mode}; the trainer needs NEXT_STEP")
+            # step() reads a NEXT_STEP reset row after every episode end (module docstring)
+            raise self.refused(f"{env_id}'s vector env autoresets in mode {mode}; the trainer needs NEXT_STEP")
         self.num_envs = num_envs
         self.seed = seed
         obs_space, act_space = self.env.single_observation_space, self.env.single_action_space
         self.images = isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 3 and obs_space.dtype == np.uint8
         if not (isinstance(obs_space, spaces.Box) and (len(obs_space.shape) == 1 or self.images)):
-            raise InputError(f"{env_id} has observation space {obs_space}; supported: a 1-D Box, uint8 images")
+            raise self.refused(f"{env_id} has observation space {obs_space}; supported: a 1-D Box, uint8 images")
         if self.images and norm_obs:
-            raise InputError(f"{env_id} has image observations (scaled to [0, 1]): drop --norm-obs")
+            raise self.refused(f"{env_id} has image observations (scaled to [0, 1]): drop --norm-obs")
         if isinstance(act_space, spaces.Discrete):
             self.action_kind, self.action_dim = "discrete", int(act_space.n)
         elif isinstance(act_space, spaces.Box) and len(act_space.shape) == 1:
             self.action_kind, self.action_dim = "continuous", int(act_space.shape[0])
             self.action_low, self.action_high = act_space.low, act_space.high
         else:
-            raise InputError(f"{env_id} has action space {act_space}; supported: Discrete and a 1-D Box")
+            raise self.refused(f"{env_id} has action space {act_space}; supported: Discrete and a 1-D Box")
         self.obs_shape: tuple[int, ...] = tuple(int(d) for d in obs_space.shape)
         self.obs_dtype = np.uint8 if self.images else np.float64  # images stay uint8, 8x smaller in replay
         self.atari = is_atari(env_id)
@@ -321,6 +321,11 @@ class Envs:
         self.episode_length = np.zeros(num_envs, dtype=np.int64)
         self.prev_done = np.zeros(num_envs, dtype=bool)
         self.step_seconds = 0.0  # wall time spent inside the Gymnasium vector env's step
+
+    def refused(self, message: str) -> InputError:
+        """The error for an env the trainer cannot use, its vector env (and worker processes) closed first."""
+        self.close()
+        return InputError(message)
 
     def reset(self) -> np.ndarray:
         """Start every member's first episode. -> (N, *obs_shape) raw observations."""

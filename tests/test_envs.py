@@ -129,3 +129,11 @@ def test_a_ctrl_c_while_the_workers_are_forked_is_raised_once_they_are(monkeypat
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler as it was
     made[0].reset(seed=0), made[0].step(np.zeros(2, dtype=np.int64))  # the workers took the Ctrl-C and go on
     made[0].close()
+
+
+def test_an_env_the_trainer_cannot_use_is_refused_with_its_workers_ended(monkeypatch):
+    made, make = [], envs.make_vector_env
+    monkeypatch.setattr(envs, "make_vector_env", lambda *args: made.append(make(*args)) or made[-1])
+    with pytest.raises(envs.InputError, match="observation space"):
+        Envs("Blackjack-v1", 2, seed=0, workers=True)  # a Tuple of Discrete observations
+    assert made[0].closed and not any(process.is_alive() for process in made[0].processes)

@@ -1,16 +1,15 @@
 """Atari: the DeepMind preprocessing on a real ALE game, episodic life, reward clipping, image replay."""
 
-import contextlib
 import importlib.util
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
+from procs import ctrl_c
 
 import a2cer
 import cli
@@ -211,10 +210,5 @@ def test_a_ctrl_c_ends_bench_py_and_its_emulator_workers(tmp_path):
     while len(open(children).read().split()) < 6 and time.monotonic() < deadline:  # 3 vector envs x 2 workers
         time.sleep(0.1)
     time.sleep(1.0)  # the warm-up
-    os.killpg(proc.pid, signal.SIGINT)
-    try:
-        _, err = proc.communicate(timeout=30)
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)  # nothing left running if it hung
+    _, err = ctrl_c(proc, timeout=30)
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "bench.py: interrupted", err

@@ -1,7 +1,6 @@
 """Bad input, interruptions, resume, divergence: nothing a user did or suffered costs them a run."""
 
 import collections
-import contextlib
 import json
 import multiprocessing
 import os
@@ -14,6 +13,7 @@ import types
 
 import numpy as np
 import pytest
+from procs import ctrl_c
 from test_atari import needs_ale
 
 import a2cer
@@ -281,8 +281,7 @@ def test_ctrl_c_with_worker_processes_checkpoints_and_exits_130(tmp_path):
     cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), *flags, "--logdir", str(logdir)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     wait_for_rows(logdir / "progress.csv", 3, proc)
-    os.killpg(proc.pid, signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+    out, err = ctrl_c(proc, timeout=60)
     assert proc.returncode == 128 + signal.SIGINT, err
     assert "stopped by SIGINT" in out and "Traceback" not in err
     with np.load(logdir / "model.npz") as data:
@@ -296,12 +295,7 @@ def test_ctrl_c_on_a_sweep_stops_its_runs_checkpointed_and_exits_130_in_one_line
     runs_dir = tmp_path / "sweep" / "CartPole-v1"
     for seed in (1, 2):
         wait_for_rows(runs_dir / f"buffer_0__seed{seed}" / "progress.csv", 1, proc)  # both training
-    os.killpg(proc.pid, signal.SIGINT)
-    try:
-        out, err = proc.communicate(timeout=60)
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)  # nothing left running if it hung
+    out, err = ctrl_c(proc, timeout=60)
     assert proc.returncode == 130 and err.strip().splitlines() == [
         "sweep.py: interrupted; the same command finishes the rest (local runs go on from their checkpoints, Ray runs "
         "start again)"

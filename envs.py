@@ -32,12 +32,12 @@ from __future__ import annotations
 import atexit
 import contextlib
 import difflib
-import functools
 import importlib.util
 import os
 import re
 import signal
 import time
+import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -211,14 +211,17 @@ def signals_held(signals: tuple[int, ...]) -> Iterator[None]:
 
 
 def kill_workers(vector_env: gym.vector.VectorEnv, owner: int) -> None:
-    """At exit of process ``owner``, the worker processes of a vector env never closed (``Envs`` registers it): they
-    ignore SIGTERM, so multiprocessing would wait for them forever, and a step cut short (a Ctrl-C) leaves Gymnasium's
-    own close waiting for results already taken. Killed, they end at once; the env counts as closed (its ``__del__``
-    does nothing). Nothing in a child that ``os.fork`` made and that exits: the workers are its parent's."""
-    if os.getpid() != owner:
+    """The worker processes of a vector env never closed, in process ``owner``, once its ``Envs`` is garbage-collected
+    or at the exit (``Envs.end_workers``): they ignore SIGTERM, so multiprocessing would wait for them forever, and a
+    step cut short (a Ctrl-C) leaves Gymnasium's own close waiting for results already taken. Killed, they end at once
+    (and are reaped); the env counts as closed (its ``__del__`` does nothing). Nothing in a child that ``os.fork`` made:
+    the workers are its parent's, and nothing for a vector env without workers (its own ``__del__`` closes it)."""
+    processes = getattr(vector_env, "processes", ())
+    if os.getpid() != owner or not processes:
         return
-    for process in getattr(vector_env, "processes", ()):
+    for process in processes:
         process.kill()
+        process.join()
     vector_env.closed = True
 
 
@@ -287,9 +290,12 @@ class Envs:
         self.env_id = env_id
         with signals_held((signal.SIGINT, signal.SIGTERM) if workers else ()):  # raised once the exit hook is set
             self.env = make_vector_env(env_id, num_envs, workers, fire_reset)
-            self.at_exit = functools.partial(kill_workers, self.env, os.getpid())  # an Envs never closed: at exit
+            # An Envs never closed: its workers killed once it is garbage-collected, or at the exit (atexit's order:
+            # before multiprocessing's own hook, which would wait for them forever; a finalize's could come after it)
+            self.end_workers = weakref.finalize(self, kill_workers, self.env, os.getpid())
+            self.end_workers.atexit = False
             if workers:
-                atexit.register(self.at_exit)
+                atexit.register(self.end_workers)
         if (mode := self.env.metadata.get("autoreset_mode")) != gym.vector.AutoresetMode.NEXT_STEP:
             # step() reads a NEXT_STEP reset row after every episode end (module docstring)
             raise self.refused(f"{env_id}'s vector env autoresets in mode {mode}; the trainer needs NEXT_STEP")
@@ -422,4 +428,5 @@ class Envs:
 
     def close(self) -> None:
         self.env.close()
-        atexit.unregister(self.at_exit)  # closed: nothing left to do at exit
+        self.end_workers.detach()  # closed: nothing left to do at its collection or the exit
+        atexit.unregister(self.end_workers)

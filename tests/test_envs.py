@@ -112,6 +112,22 @@ def test_a_closed_envs_leaves_nothing_for_the_exit():
     assert alive() is None  # the exit hook (which held the vector env) is gone with the close
 
 
+def test_an_envs_dropped_unclosed_ends_its_workers_at_once():
+    """An Envs with workers that is never closed (a notebook's reassigned variable): its workers were left until the
+    exit, 16 processes per Envs. Now they end once it is garbage-collected; a closed one's vector env is left as is."""
+    dropped, closed = Envs("CartPole-v1", 2, seed=0, workers=True), Envs("CartPole-v1", 2, seed=0, workers=True)
+    processes, vector_env = dropped.env.processes, dropped.env
+    closed.close()
+    del dropped
+    gc.collect()
+    assert not any(process.is_alive() for process in processes) and vector_env.closed
+    plain = Envs("CartPole-v1", 2, seed=0)  # no workers: its vector env closes itself when collected, as before
+    vector_env = plain.env
+    plain.end_workers()
+    assert not vector_env.closed
+    plain.close()
+
+
 def test_a_ctrl_c_while_the_workers_are_forked_is_raised_once_they_are(monkeypatch):
     """The workers are forked with SIGINT and SIGTERM held (they ignore both for good); a Ctrl-C in that second was
     dropped (the parent ignored it too), and a run went on to its end. Now it is raised once the exit hook is set."""
@@ -124,11 +140,13 @@ def test_a_ctrl_c_while_the_workers_are_forked_is_raised_once_they_are(monkeypat
         return made[-1]
 
     monkeypatch.setattr(envs.gym, "make_vec", make_then_ctrl_c)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt) as caught:  # its traceback keeps the half-made Envs
         Envs("CartPole-v1", 2, seed=0, workers=True)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler as it was
     made[0].reset(seed=0), made[0].step(np.zeros(2, dtype=np.int64))  # the workers took the Ctrl-C and go on
-    made[0].close()
+    del caught
+    gc.collect()
+    assert not any(process.is_alive() for process in made[0].processes)  # and end with the Envs nobody can close
 
 
 def test_an_env_the_trainer_cannot_use_is_refused_with_its_workers_ended(monkeypatch):

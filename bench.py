@@ -30,6 +30,7 @@ import argparse
 import json
 import os
 import resource
+import signal
 import sys
 import time
 
@@ -257,7 +258,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def stop_on_sigterm(signum: int, _frame) -> None:
+    """A kill (SIGTERM): one line and exit 143, as a Ctrl-C ends (at the default action the emulator workers, which
+    ignore SIGTERM, were left to fail on their broken pipes, a traceback each)."""
+    print(f"bench.py: stopped by {signal.Signals(signum).name}", file=sys.stderr)
+    sys.exit(128 + signum)  # the exit hooks run: envs.kill_workers ends the workers
+
+
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, stop_on_sigterm)
     try:
         sys.exit(main())
     except KeyboardInterrupt:  # Ctrl-C: one line, no traceback; envs.kill_workers ends the emulator workers

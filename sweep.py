@@ -32,6 +32,7 @@ import json
 import os
 import re
 import shlex
+import signal
 import subprocess
 import sys
 import tempfile
@@ -115,8 +116,28 @@ def run_in_place(job: Job) -> tuple[int, dict[str, bytes]]:
     os.makedirs(job.run_dir, exist_ok=True)
     with open(os.path.join(job.run_dir, "stdout.log"), "ab") as log:
         cmd = [sys.executable, os.path.join(HERE, "a2cer.py"), *flags]
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **ONE_BLAS_THREAD}).returncode
-    return rc, {}
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **ONE_BLAS_THREAD})
+        RUNNING.add(proc)
+        try:
+            for signum in STOPPED:  # a kill that came as it started: passed on here (stop_runs did not see it)
+                proc.send_signal(signum)
+            return proc.wait(), {}
+        finally:
+            RUNNING.discard(proc)
+
+
+RUNNING: set[subprocess.Popen] = set()  # the local runs going on
+STOPPED: list[int] = []  # the signal that stops the sweep, once one has
+
+
+def stop_runs(signum: int, _frame) -> None:
+    """SIGTERM to the sweep alone (a kill of its process, not of its group as a Ctrl-C is): passed on to its local
+    runs, which stop checkpointed, then the sweep ends as at a Ctrl-C (no queued run starts). At the default action
+    the sweep ended at once and its runs trained on to their end, unseen."""
+    STOPPED.append(signum)
+    for proc in list(RUNNING):
+        proc.send_signal(signum)
+    raise KeyboardInterrupt
 
 
 def store(run_dir: str, files: dict[str, bytes]) -> None:
@@ -418,9 +439,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, stop_runs)
     try:
         sys.exit(main())
     except KeyboardInterrupt:  # Ctrl-C reaches the local runs too: they stop, checkpointed once they have begun
-        print("sweep.py: interrupted; the same command finishes the rest (local runs go on from their checkpoints, "
+        signum = STOPPED[0] if STOPPED else signal.SIGINT
+        how = f"stopped by {signal.Signals(signum).name}" if STOPPED else "interrupted"
+        print(f"sweep.py: {how}; the same command finishes the rest (local runs go on from their checkpoints, "
               "Ray runs start again)", file=sys.stderr)  # fmt: skip
-        sys.exit(130)
+        sys.exit(128 + signum)

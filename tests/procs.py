@@ -1,4 +1,4 @@
-"""A command of the project run as a process group and stopped as a Ctrl-C stops it, for the signal tests."""
+"""A command of the project run as a process group and stopped as a Ctrl-C or a kill stops it, for the signal tests."""
 
 import contextlib
 import os
@@ -10,7 +10,16 @@ def ctrl_c(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
     """SIGINT to ``proc``'s process group (a Ctrl-C in its terminal: its env workers and runs too), then its output
     once it ends. If it has not ended within ``timeout`` seconds, the group is killed (nothing left running) and
     ``subprocess.TimeoutExpired`` is raised. ``proc`` leads its group (``process_group=0`` or ``start_new_session``)."""
-    os.killpg(proc.pid, signal.SIGINT)
+    return stopped(proc, timeout, lambda: os.killpg(proc.pid, signal.SIGINT))
+
+
+def kill(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
+    """SIGTERM to ``proc`` alone (``kill PID``: its workers and runs are not signalled), then as ``ctrl_c``."""
+    return stopped(proc, timeout, lambda: proc.send_signal(signal.SIGTERM))
+
+
+def stopped(proc: subprocess.Popen, timeout: float, stop) -> tuple[str, str]:
+    stop()
     try:
         return proc.communicate(timeout=timeout)
     finally:

@@ -8,8 +8,8 @@ import sys
 import time
 
 import numpy as np
+import procs
 import pytest
-from procs import ctrl_c
 
 import a2cer
 import cli
@@ -199,10 +199,12 @@ def test_fire_reset_needs_an_atari_game_with_a_fire_action():
 
 
 @needs_ale
-def test_a_ctrl_c_ends_bench_py_and_its_emulator_workers(tmp_path):
+@pytest.mark.parametrize("kill", [False, True])
+def test_a_ctrl_c_or_a_kill_ends_bench_py_and_its_emulator_workers(tmp_path, kill):
     """A Ctrl-C (SIGINT to the process group) during bench.py's Pong runs: one line and exit 130. bench.py has no
     stop handler, so its vector envs are never closed: the workers, which ignore SIGINT and SIGTERM, kept the process
-    from ending (envs.kill_workers)."""
+    from ending (envs.kill_workers). A kill (SIGTERM to bench.py alone): one line and exit 143; the workers, left at
+    the default action, each printed a BrokenPipeError traceback."""
     cmd = [sys.executable, os.path.join(ROOT, "bench.py"), "--env", "PongNoFrameskip-v4", "--nenvs", "2"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stderr=subprocess.PIPE, text=True, process_group=0)
     children = f"/proc/{proc.pid}/task/{proc.pid}/children"
@@ -210,5 +212,8 @@ def test_a_ctrl_c_ends_bench_py_and_its_emulator_workers(tmp_path):
     while len(open(children).read().split()) < 6 and time.monotonic() < deadline:  # 3 vector envs x 2 workers
         time.sleep(0.1)
     time.sleep(1.0)  # the warm-up
-    _, err = ctrl_c(proc, timeout=30)
-    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "bench.py: interrupted", err
+    _, err = (procs.kill if kill else procs.ctrl_c)(proc, timeout=30)
+    line = "bench.py: stopped by SIGTERM" if kill else "bench.py: interrupted"
+    assert (proc.returncode, err.strip().splitlines()[-1]) == (143 if kill else 130, line) and "Error" not in err, err
+    with pytest.raises(ProcessLookupError):
+        os.killpg(proc.pid, 0)  # nothing of the group is left: no worker goes on

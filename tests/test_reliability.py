@@ -12,8 +12,8 @@ import time
 import types
 
 import numpy as np
+import procs
 import pytest
-from procs import ctrl_c
 from test_atari import needs_ale
 
 import a2cer
@@ -281,30 +281,34 @@ def test_ctrl_c_with_worker_processes_checkpoints_and_exits_130(tmp_path):
     cmd = [sys.executable, os.path.join(ROOT, "a2cer.py"), *flags, "--logdir", str(logdir)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     wait_for_rows(logdir / "progress.csv", 3, proc)
-    out, err = ctrl_c(proc, timeout=60)
+    out, err = procs.ctrl_c(proc, timeout=60)
     assert proc.returncode == 128 + signal.SIGINT, err
     assert "stopped by SIGINT" in out and "Traceback" not in err
     with np.load(logdir / "model.npz") as data:
         assert data["counters"][0] == json.loads((logdir / "summary.json").read_text())["steps"]
 
 
-def test_ctrl_c_on_a_sweep_stops_its_runs_checkpointed_and_exits_130_in_one_line(tmp_path):
+@pytest.mark.parametrize("kill", [False, True])
+def test_ctrl_c_or_a_kill_of_a_sweep_stops_its_runs_checkpointed_in_one_line(tmp_path, kill):
+    """A Ctrl-C reaches the sweep and its runs (the process group): exit 130. A kill (SIGTERM to the sweep alone) is
+    passed on to its runs: exit 143; at the default action the sweep ended and its runs trained on to their end."""
     cmd = [sys.executable, os.path.join(ROOT, "sweep.py"), "--out", str(tmp_path / "sweep"), "--env", "CartPole-v1",
            "--total-steps", "5000000", "--seeds", "1", "2", "--setting", "--buffer 0"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     runs_dir = tmp_path / "sweep" / "CartPole-v1"
     for seed in (1, 2):
         wait_for_rows(runs_dir / f"buffer_0__seed{seed}" / "progress.csv", 1, proc)  # both training
-    out, err = ctrl_c(proc, timeout=60)
-    assert proc.returncode == 130 and err.strip().splitlines() == [
-        "sweep.py: interrupted; the same command finishes the rest (local runs go on from their checkpoints, Ray runs "
+    out, err = (procs.kill if kill else procs.ctrl_c)(proc, timeout=60)
+    name, how = ("SIGTERM", "stopped by SIGTERM") if kill else ("SIGINT", "interrupted")
+    assert proc.returncode == 128 + signal.Signals[name] and err.strip().splitlines() == [
+        f"sweep.py: {how}; the same command finishes the rest (local runs go on from their checkpoints, Ray runs "
         "start again)"
     ], err
     for seed in (1, 2):
         run = runs_dir / f"buffer_0__seed{seed}"
         summary = json.loads((run / "summary.json").read_text())
         with np.load(run / "model.npz") as data:
-            assert summary["signal"] == "SIGINT" and data["counters"][0] == summary["steps"] < 5_000_000
+            assert summary["signal"] == name and data["counters"][0] == summary["steps"] < 5_000_000
 
 
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])

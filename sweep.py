@@ -7,9 +7,10 @@
 
 Each run is ``a2cer.py <setting> <--flags> --env E --seed S --total-steps N`` in a process of its own with
 one BLAS thread, so that the workers do not fight over cores, and lands in ``OUT/<env>/<setting>__seed<S>``
-(its output in ``stdout.log`` there). A run whose ``summary.json`` says it finished its steps is skipped;
-a local run stopped before its end, or asked for more steps, goes on from its last checkpoint (``a2cer.py
---resume``), so an interrupted sweep resumes where it stopped, long runs included. ``--table2`` runs the
+(its output in ``stdout.log`` there: its first lines, a progress line every 10 s, how it ended). A run whose
+``summary.json`` says it finished its steps is skipped; a local run stopped before its end, or asked for more
+steps, goes on from its last checkpoint (``a2cer.py --resume``), so an interrupted sweep resumes where it
+stopped, long runs included. ``--table2`` runs the
 settings of the paper's Table II (``plots.TABLE2_GRIDS``) for each environment. The summary gives, per
 setting, how many seeds end at the threshold, the median steps to it over the seeds that reached it (the
 paper's Sec. III-C metric, a running average: ours over the last 100 episodes), the median and worst final
@@ -110,7 +111,7 @@ def run_in_place(job: Job) -> tuple[int, dict[str, bytes]]:
     stdout.log there. A run stopped before its end (it has a checkpoint, no finished summary) is resumed from
     it, so a long run keeps its progress across an interrupted sweep. -> (exit code, no files to store)."""
     if os.path.isfile(os.path.join(job.run_dir, "model.npz")):
-        flags = ["--resume", job.run_dir, "--total-steps", total_steps(job), "--quiet"]
+        flags = ["--resume", job.run_dir, "--total-steps", total_steps(job), "--no-quiet"]  # an older sweep's: --quiet
     else:  # new, or stopped before its first checkpoint: nothing of it can be kept
         flags = [*job.flags, "--logdir", job.run_dir, "--overwrite"]
     os.makedirs(job.run_dir, exist_ok=True)
@@ -212,7 +213,7 @@ def make_jobs(args: argparse.Namespace) -> list[Job]:
 
 def sweep_flags(env: str, seed: int, steps: int) -> list[str]:
     """The a2cer.py flags the sweep gives each run after its setting and --flags (and --logdir: ``run_dir``)."""
-    return ["--env", env, "--seed", str(seed), "--total-steps", str(steps), "--quiet"]
+    return ["--env", env, "--seed", str(seed), "--total-steps", str(steps)]
 
 
 SWEEPS_OWN = {"env", "seed", "total_steps", "logdir", "save", "overwrite"}  # of each run: the sweep sets them

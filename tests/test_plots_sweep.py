@@ -342,6 +342,9 @@ def test_sweep_runs_then_resumes_without_rerunning(tmp_path, capsys):
     config = json.loads((run / "config.json").read_text())["config"]
     assert config["logdir"] == str(run) and config["buffer"] == 2 and config["total_steps"] == 600
     assert json.loads((run / "summary.json").read_text())["steps"] == 600
+    log = (run / "stdout.log").read_text()  # what a2cer.py printed: it was empty, the runs were --quiet
+    assert log.startswith("A2CER on CartPole-v1")
+    assert re.search(r"^step +600/600 .*\n(done|solved|not solved)", log, re.M)  # the last progress line, the end
     before = {p: os.path.getmtime(tmp_path / "s" / p) for p in layout(tmp_path / "s")}
     rc, out = run_sweep(tmp_path / "s", capsys)
     assert rc == 0 and "0 runs to do (2 already finished)" in out

@@ -490,11 +490,11 @@ def main(argv: list[str] | None = None) -> int:
     except (FloatingPointError, OSError, MemoryError) as e:  # divergence, a full disk, too many --nenvs for the RAM
         print(f"a2cer.py: {e or type(e).__name__}", file=sys.stderr)  # the first two name the last good checkpoint
         return 1
-    except KeyboardInterrupt:  # Ctrl-C outside the training loop (whose handler ends a run checkpointed), or in --eval
-        print("a2cer.py: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C or a kill outside the training loop (whose handler checkpoints), --eval's
+        return cli.interrupted("a2cer.py", e)  # one line; 130, or 143 after SIGTERM (cli.terminate)
     return 128 + signal.Signals[summary["signal"]].value if summary["signal"] else 0
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, cli.terminate)  # a kill before or after the training loop: ended as a Ctrl-C
     sys.exit(main())

@@ -36,6 +36,7 @@ import time
 
 import numpy as np
 
+import cli
 import envs
 import nets
 import runs
@@ -258,17 +259,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def stop_on_sigterm(signum: int, _frame) -> None:
-    """A kill (SIGTERM): one line and exit 143, as a Ctrl-C ends (at the default action the emulator workers, which
-    ignore SIGTERM, were left to fail on their broken pipes, a traceback each)."""
-    print(f"bench.py: stopped by {signal.Signals(signum).name}", file=sys.stderr)
-    sys.exit(128 + signum)  # the exit hooks run: envs.kill_workers ends the workers
-
-
 if __name__ == "__main__":
-    signal.signal(signal.SIGTERM, stop_on_sigterm)
+    signal.signal(signal.SIGTERM, cli.terminate)  # a kill as a Ctrl-C: at the default action each worker's traceback
     try:
         sys.exit(main())
-    except KeyboardInterrupt:  # Ctrl-C: one line, no traceback; envs.kill_workers ends the emulator workers
-        print("bench.py: interrupted", file=sys.stderr)
-        sys.exit(130)
+    except KeyboardInterrupt as e:  # one line, no traceback; envs.kill_workers ends the emulator workers at the exit
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the exit hooks short
+        sys.exit(cli.interrupted("bench.py", e))

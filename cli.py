@@ -443,6 +443,24 @@ class ProgressLine:
         self.ended = True
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM where no stop handler runs (a2cer.py's start-up, --eval, bench.py): it ends the command as a Ctrl-C
+    does (env workers closed, one line), not at the default action (each env worker's traceback)."""
+
+
+def terminate(signum: int, _frame) -> None:
+    """The SIGTERM handler of a2cer.py outside the training loop's (``catch_stop_signals``) and of bench.py."""
+    signal.signal(signum, signal.SIG_IGN)  # once: a second kill must not cut the clean-up short
+    raise Terminated
+
+
+def interrupted(script: str, e: KeyboardInterrupt) -> int:
+    """The one line of a command that a Ctrl-C or ``Terminated`` ended; -> its exit code, 130 or 143."""
+    killed = isinstance(e, Terminated)
+    print(f"{script}: {'stopped by SIGTERM' if killed else 'interrupted'}", file=sys.stderr)
+    return 128 + (signal.SIGTERM if killed else signal.SIGINT)
+
+
 def catch_stop_signals(cleanup: contextlib.ExitStack) -> dict:
     """SIGINT, SIGTERM and SIGHUP set ``stop["signal"]`` (their name) instead of ending the process, so the loop
     can end after the current update with a checkpoint. The old handlers return when ``cleanup`` closes.

@@ -219,8 +219,9 @@ def kill_workers(vector_env: gym.vector.VectorEnv, owner: int) -> None:
     processes = getattr(vector_env, "processes", ())
     if os.getpid() != owner or not processes:
         return
-    for process in processes:
+    for process in processes:  # all killed first: a second Ctrl-C in a join leaves none running
         process.kill()
+    for process in processes:
         process.join()
     vector_env.closed = True
 
@@ -427,6 +428,8 @@ class Envs:
             rms.count = float(arrays[f"{name}/count"])
 
     def close(self) -> None:
+        if getattr(self.env, "_state", None) not in (None, gym.vector.async_vector_env.AsyncState.DEFAULT):
+            kill_workers(self.env, os.getpid())  # a step or reset cut short: Gymnasium's close would wait forever
         self.env.close()
         self.end_workers.detach()  # closed: nothing left to do at its collection or the exit
         atexit.unregister(self.end_workers)

@@ -132,13 +132,16 @@ STOPPED: list[int] = []  # the signal that stops the sweep, once one has
 
 
 def stop_runs(signum: int, _frame) -> None:
-    """SIGTERM to the sweep alone (a kill of its process, not of its group as a Ctrl-C is): passed on to its local
-    runs, which stop checkpointed, then the sweep ends as at a Ctrl-C (no queued run starts). At the default action
-    the sweep ended at once and its runs trained on to their end, unseen."""
+    """SIGINT or SIGTERM: passed on to the local runs, which stop checkpointed, then, at the first, the sweep ends
+    once they have (no queued run starts). A Ctrl-C reaches the runs too (the process group); a kill of the sweep
+    alone did not: at the default action it ended at once and its runs trained on to their end, unseen. A second
+    signal is passed on only: it cut the wait for the runs short."""
+    first = not STOPPED
     STOPPED.append(signum)
     for proc in list(RUNNING):
         proc.send_signal(signum)
-    raise KeyboardInterrupt
+    if first:
+        raise KeyboardInterrupt
 
 
 def store(run_dir: str, files: dict[str, bytes]) -> None:
@@ -178,7 +181,10 @@ def run_ray(jobs: list[Job], address: str) -> Iterator[tuple[Job, int, dict[str,
         raise SystemExit("sweep.py: error: --ray needs Ray: pip install -r requirements-ray.txt") from None
     excludes = [".venv", "venv", "runs", ".git", "figures", "__pycache__", ".pytest_cache", ".ruff_cache"]
     runtime_env = {"working_dir": HERE, "excludes": excludes}
+    handlers = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}  # stop_runs (main)
     ray.init(address=None if address == "local" else address, runtime_env=runtime_env, log_to_driver=False)
+    for signum, handler in handlers.items():  # ray.init put its own in their place (SIGTERM: sys.exit(15))
+        signal.signal(signum, handler)
     try:
         task = ray.remote(num_cpus=1)(run_job)
         pending = {task.remote(job.flags): job for job in jobs}
@@ -440,12 +446,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    signal.signal(signal.SIGTERM, stop_runs)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, stop_runs)
     try:
         sys.exit(main())
-    except KeyboardInterrupt:  # Ctrl-C reaches the local runs too: they stop, checkpointed once they have begun
+    except KeyboardInterrupt:  # the local runs stop, checkpointed once they have begun
+        for signum in (signal.SIGINT, signal.SIGTERM):  # its runs have ended: a later signal must not cut the exit
+            signal.signal(signum, signal.SIG_IGN)
         signum = STOPPED[0] if STOPPED else signal.SIGINT
-        how = f"stopped by {signal.Signals(signum).name}" if STOPPED else "interrupted"
+        how = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"
         print(f"sweep.py: {how}; the same command finishes the rest (local runs go on from their checkpoints, "
               "Ray runs start again)", file=sys.stderr)  # fmt: skip
         sys.exit(128 + signum)

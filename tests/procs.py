@@ -4,6 +4,7 @@ import contextlib
 import os
 import signal
 import subprocess
+import time
 
 
 def ctrl_c(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
@@ -13,9 +14,16 @@ def ctrl_c(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
     return stopped(proc, timeout, lambda: os.killpg(proc.pid, signal.SIGINT))
 
 
-def kill(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
-    """SIGTERM to ``proc`` alone (``kill PID``: its workers and runs are not signalled), then as ``ctrl_c``."""
-    return stopped(proc, timeout, lambda: proc.send_signal(signal.SIGTERM))
+def kill(proc: subprocess.Popen, timeout: float, times: int = 1) -> tuple[str, str]:
+    """SIGTERM to ``proc`` alone (``kill PID``: its workers and runs are not signalled), ``times`` times 20 ms apart,
+    then as ``ctrl_c``."""
+
+    def send() -> None:
+        for i in range(times):
+            time.sleep(0.02 * (i > 0))
+            proc.send_signal(signal.SIGTERM)
+
+    return stopped(proc, timeout, send)
 
 
 def stopped(proc: subprocess.Popen, timeout: float, stop) -> tuple[str, str]:

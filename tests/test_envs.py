@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+import types
 import weakref
 
 import gymnasium as gym
@@ -126,6 +127,34 @@ def test_an_envs_dropped_unclosed_ends_its_workers_at_once():
     plain.end_workers()
     assert not vector_env.closed
     plain.close()
+
+
+def test_kill_workers_kills_every_worker_before_it_waits_for_one():
+    """A second Ctrl-C in the wait for one worker left the rest running (they ignore SIGTERM): the exit then hung."""
+
+    class Worker:
+        killed = False
+
+        def kill(self):
+            self.killed = True
+
+        def join(self):
+            assert all(worker.killed for worker in workers), "waited for a worker before the others were killed"
+
+    workers = [Worker() for _ in range(3)]
+    vector_env = types.SimpleNamespace(processes=workers, closed=False)
+    envs.kill_workers(vector_env, os.getpid())
+    assert vector_env.closed
+
+
+def test_closing_an_envs_whose_step_was_cut_short_ends_its_workers():
+    """A Ctrl-C or a kill inside a step (some results taken) then close(): Gymnasium's close waited forever for
+    the results already taken."""
+    code = "import numpy as np; from envs import Envs; e = Envs('CartPole-v1', 2, seed=0, workers=True); e.reset()"
+    code += "; e.env.step_async(np.zeros(2, dtype=np.int64)); e.env.parent_pipes[0].recv(); e.close()"
+    code += "; print(all(not p.is_alive() for p in e.env.processes))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert out.stdout.strip() == "True", out.stderr
 
 
 def test_a_ctrl_c_while_the_workers_are_forked_is_raised_once_they_are(monkeypatch):

@@ -6,6 +6,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -477,8 +478,10 @@ def test_sweep_on_ray_gives_the_local_layout_and_numbers(tmp_path, capsys, monke
     ray_tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
     before = set(os.listdir("/tmp/ray")) if os.path.isdir("/tmp/ray") else set()  # another Ray user's sessions
     monkeypatch.setenv("RAY_TMPDIR", ray_tmp)  # Ray's session folders go here, not into /tmp/ray
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)  # the sweep's own, run as a command
     try:
         rc, _ = run_sweep(tmp_path / "ray", capsys, "--ray", "local")
+        assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers  # not ray.init's
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert rc == 0

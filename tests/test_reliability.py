@@ -288,6 +288,25 @@ def test_ctrl_c_with_worker_processes_checkpoints_and_exits_130(tmp_path):
         assert data["counters"][0] == json.loads((logdir / "summary.json").read_text())["steps"]
 
 
+def test_a_kill_while_a_run_starts_ends_it_in_one_line_with_its_workers(tmp_path):
+    """SIGTERM (twice) before the training loop's handler: the env workers forked, the first reset under way. At the
+    default action the run died and each worker printed an EOFError or BrokenPipeError traceback."""
+    logdir = tmp_path / "run"
+    code = (
+        "import runpy, sys, time; import envs; reset = envs.Envs.reset\n"
+        "def slow_reset(self):\n    print('resetting', flush=True); time.sleep(30); return reset(self)\n"
+        "envs.Envs.reset = slow_reset\n"
+        f"sys.argv = ['a2cer.py', '--env', 'CartPole-v1', '--workers', '--logdir', {str(logdir)!r}]\n"
+        "runpy.run_path('a2cer.py', run_name='__main__')"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)  # fmt: skip
+    assert proc.stdout.readline() == "resetting\n"
+    out, err = procs.kill(proc, timeout=30, times=2)
+    assert (proc.returncode, err) == (128 + signal.SIGTERM, "a2cer.py: stopped by SIGTERM\n")
+    assert not logdir.exists()  # nothing was written: the folder it made is removed again
+
+
 @pytest.mark.parametrize("kill", [False, True])
 def test_ctrl_c_or_a_kill_of_a_sweep_stops_its_runs_checkpointed_in_one_line(tmp_path, kill):
     """A Ctrl-C reaches the sweep and its runs (the process group): exit 130. A kill (SIGTERM to the sweep alone) is
@@ -298,7 +317,7 @@ def test_ctrl_c_or_a_kill_of_a_sweep_stops_its_runs_checkpointed_in_one_line(tmp
     runs_dir = tmp_path / "sweep" / "CartPole-v1"
     for seed in (1, 2):
         wait_for_rows(runs_dir / f"buffer_0__seed{seed}" / "progress.csv", 1, proc)  # both training
-    out, err = (procs.kill if kill else procs.ctrl_c)(proc, timeout=60)
+    out, err = procs.kill(proc, timeout=60, times=3) if kill else procs.ctrl_c(proc, timeout=60)  # 3: no traceback
     name, how = ("SIGTERM", "stopped by SIGTERM") if kill else ("SIGINT", "interrupted")
     assert proc.returncode == 128 + signal.Signals[name] and err.strip().splitlines() == [
         f"sweep.py: {how}; the same command finishes the rest (local runs go on from their checkpoints, Ray runs "

@@ -153,7 +153,7 @@ def bench_cnn(batch: int, repeats: int, seconds: float) -> list[dict]:
     runs.use_blas_threads(runs.training_blas_threads(a2cer.Config(env="PongNoFrameskip-v4"), a2cer.BLAS_THREADS))
     rng = np.random.default_rng(0)
     trunk = nets.cnn((84, 84, 4), rng, dtype=np.float32)
-    x = rng.uniform(0, 1, (batch, 84, 84, 4)).astype(np.float32)
+    x = rng.integers(0, 256, (batch, 84, 84, 4), dtype=np.uint8)  # pixels, as the first layer takes them
     rows = []
     for i, layer in enumerate(trunk.layers):
         out = layer.forward(x)

@@ -65,10 +65,7 @@ class Linear:
     def __init__(
         self, n_in: int, n_out: int, gain: float, rng: np.random.Generator, dtype=np.float64, input_grad: bool = True
     ):
-        self.params = {
-            "W": orthogonal((n_in, n_out), gain, rng).astype(dtype),
-            "b": np.zeros(n_out, dtype=dtype),
-        }
+        self.params = {"W": orthogonal((n_in, n_out), gain, rng).astype(dtype), "b": np.zeros(n_out, dtype=dtype)}
         self.grads = {k: np.zeros_like(v) for k, v in self.params.items()}
         self.x: np.ndarray | None = None
         self.input_grad = input_grad
@@ -131,14 +128,16 @@ class Conv2d:
     (col2im, one strided slice per kernel offset, 16 observations at a time so that their part of dx stays
     in cache: the same sums in the same order); ``input_grad=False`` skips dx (the first layer, whose input is
     the observation). im2col and col2im run on parts of the batch in ``COPY_THREADS`` threads at once (``over_batch``),
-    as the matrix products run in the BLAS threads. Orthogonal init on the (k k C, F) matrix, as in baselines.
+    as the matrix products run in the BLAS threads. ``x_scale`` multiplies x as it is copied (the first layer of
+    ``cnn``: uint8 pixels to [0, 1] in one pass, the bits of converting, then multiplying). The matrix is in W's dtype.
+    Orthogonal init on the (k k C, F) matrix, as in baselines.
     """
 
     def __init__(
         self, c_in: int, c_out: int, k: int, stride: int, gain: float, rng: np.random.Generator, dtype=np.float64,
-        input_grad: bool = True,
+        input_grad: bool = True, x_scale: float = 1.0,
     ):  # fmt: skip
-        self.k, self.stride, self.input_grad = k, stride, input_grad
+        self.k, self.stride, self.input_grad, self.x_scale = k, stride, input_grad, np.dtype(dtype).type(x_scale)
         w = orthogonal((k * k * c_in, c_out), gain, rng).reshape(k, k, c_in, c_out)
         self.params = {"W": w.astype(dtype), "b": np.zeros(c_out, dtype=dtype)}
         self.grads = {name: np.zeros_like(v) for name, v in self.params.items()}
@@ -147,8 +146,11 @@ class Conv2d:
         k, s = self.k, self.stride
         windows = sliding_window_view(x, (k, k), axis=(1, 2))[:, ::s, ::s].transpose(0, 1, 2, 4, 5, 3)  # a view
         self.x_shape = x.shape[1:]  # (H, W, C): no batch (ActorCritic.join_passes)
-        cols = np.empty(windows.shape, dtype=x.dtype)  # (B, H', W', k, k, C); im2col: windows.reshape(-1, k k C)
-        over_batch(lambda part: np.copyto(cols[part], windows[part]), len(x))
+        cols = np.empty(windows.shape, self.x_scale.dtype)  # (B, H', W', k, k, C); im2col: windows.reshape(-1, k k C)
+        if self.x_scale == 1:  # a copy is faster than a product by 1
+            over_batch(lambda part: np.copyto(cols[part], windows[part]), len(x))
+        else:
+            over_batch(lambda part: np.multiply(windows[part], self.x_scale, out=cols[part]), len(x))
         self.cols = cols.reshape(-1, k * k * x.shape[3])  # (B H' W', k k C)
         out = self.cols @ self.params["W"].reshape(self.cols.shape[1], -1)  # (B H' W', F)
         np.add(out, self.params["b"], out=out)  # + b, without a second array
@@ -164,7 +166,7 @@ class Conv2d:
         d_cols = (d_out @ self.params["W"].reshape(self.cols.shape[1], -1).T).reshape(b, h_out, w_out, k, k, c)
         dx = np.zeros((b, *self.x_shape), dtype=dout.dtype)
         over_batch(lambda part: self.col2im(dx[part], d_cols[part]), b)
-        return dx
+        return dx if self.x_scale == 1 else np.multiply(dx, self.x_scale, out=dx)
 
     def col2im(self, dx: np.ndarray, d_cols: np.ndarray, block: int = 16) -> None:
         """dx (B, H, W, C) += each window's gradient d_cols (B, H', W', k, k, C) where it was taken, by blocks."""
@@ -238,16 +240,17 @@ NATURE_CONV = ((32, 8, 4), (64, 4, 2), (64, 3, 1))
 
 def cnn(
     obs_shape: tuple[int, int, int], rng: np.random.Generator, conv: tuple[tuple[int, int, int], ...] = NATURE_CONV,
-    hidden: tuple[int, ...] = (512,), dtype=np.float64,
+    hidden: tuple[int, ...] = (512,), dtype=np.float64, x_scale: float = 1.0 / 255.0,
 ) -> Sequential:  # fmt: skip
-    """Conv layers (ReLU after each), flatten, dense ``hidden`` layers (ReLU), gain sqrt(2).
+    """Conv layers (ReLU after each), flatten, dense ``hidden`` layers (ReLU), gain sqrt(2); the first scales x by
+    ``x_scale`` (pixels in [0, 255], uint8, to [0, 1]).
 
     x: (B, H, W, C) -> (B, hidden[-1]); with the defaults (B, 84, 84, 4) -> (B, 512), the Nature torso.
     """
     (h, w, c), layers = obs_shape, []
     for filters, k, stride in conv:
         first = not layers  # no gradient is needed for the observations
-        layers += [Conv2d(c, filters, k, stride, np.sqrt(2.0), rng, dtype, input_grad=not first), ReLU()]
+        layers += [Conv2d(c, filters, k, stride, np.sqrt(2.0), rng, dtype, not first, x_scale if first else 1), ReLU()]
         c, h, w = filters, (h - k) // stride + 1, (w - k) // stride + 1
         if min(h, w) < 1:
             raise ValueError(f"observations of shape {obs_shape} are too small for the conv layers {conv}")
@@ -421,11 +424,8 @@ class ActorCritic:
             self.grads["log_std"] = self.flat_grads[offset:]
 
     def input(self, obs: np.ndarray) -> np.ndarray:
-        """Observations in the network's dtype; image pixels scaled from [0, 255] to [0, 1] (converted and scaled in
-        one pass: the bits of converting first, then multiplying)."""
-        if self.images:
-            return np.multiply(obs, self.dtype.type(1.0 / 255.0), dtype=self.dtype)
-        return np.asarray(obs, dtype=self.dtype)
+        """Observations in the network's dtype; image pixels as they are (``cnn``'s first layer scales them)."""
+        return obs if self.images else np.asarray(obs, dtype=self.dtype)
 
     def forward(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """obs: (B, *obs_shape) -> (policy head output (B, action_dim), values (B,)); keeps caches."""

@@ -109,14 +109,31 @@ def test_conv2d_forward_and_gradients(seed, k, stride):
     check_layer(layer, x, rng, f"Conv2d k{k} s{stride} x{x.shape}")
 
 
+def test_conv2d_scales_its_input_in_forward_and_gradients():
+    """x_scale (cnn's first layer: pixels to [0, 1]) multiplies x, so dx is scaled too (a layer that needs dx)."""
+    rng = np.random.default_rng(4)
+    layer = nets.Conv2d(2, 3, 4, 2, 1.0, rng, x_scale=0.37)
+    layer.params["b"][...] = rng.standard_normal(3)
+    x = rng.standard_normal((3, 9, 8, 2))
+    reference = naive_conv(0.37 * x, layer.params["W"], layer.params["b"], 2)
+    np.testing.assert_allclose(layer.forward(x), reference, rtol=1e-12, atol=1e-12)
+    check_layer(layer, x, rng, "Conv2d with x_scale 0.37")
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_image_pixels_enter_the_network_as_converted_then_scaled_bit_for_bit(dtype):
-    # ActorCritic.input converts and scales in one pass; the recorded runs converted first, then multiplied. A scale
-    # computed in float64 and rounded after would change 126 of the 256 values in float32.
+    """cnn's first layer scales the uint8 pixels as it copies them into its im2col matrix, in one pass; the recorded
+    runs converted them first, then multiplied (ActorCritic.input did), then copied: the same bits. A scale computed
+    in float64 and rounded after would change 126 of the 256 values in float32."""
     pixels = np.arange(256, dtype=np.uint8).reshape(4, 4, 4, 4)  # every value, as (B, H, W, C)
-    images = types.SimpleNamespace(images=True, dtype=np.dtype(dtype))
-    x = nets.ActorCritic.input(images, pixels)
-    assert x.dtype == dtype and x.tobytes() == (pixels.astype(dtype) * dtype(1.0 / 255.0)).tobytes()
+    first = nets.cnn((4, 4, 4), np.random.default_rng(0), conv=((3, 2, 1), (2, 2, 1)), hidden=(2,), dtype=dtype)
+    assert [layer.x_scale for layer in first.layers if isinstance(layer, nets.Conv2d)] == [dtype(1.0 / 255.0), 1]
+    scaled = first.layers[0]
+    plain = nets.Conv2d(4, 3, 2, 1, 1.0, np.random.default_rng(0), dtype)
+    plain.params["W"][...] = scaled.params["W"]
+    out, reference = scaled.forward(pixels), plain.forward(pixels.astype(dtype) * dtype(1.0 / 255.0))
+    assert nets.ActorCritic.input(types.SimpleNamespace(images=True), pixels) is pixels  # uint8 to the first layer
+    assert scaled.cols.tobytes() == plain.cols.tobytes() and out.tobytes() == reference.tobytes()
 
 
 def test_conv2d_input_gradient_over_more_observations_than_one_col2im_block():

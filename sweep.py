@@ -10,7 +10,7 @@ one BLAS thread, so that the workers do not fight over cores, and lands in ``OUT
 (its output in ``stdout.log`` there: its first lines, a progress line every 10 s, how it ended). A run whose
 ``summary.json`` says it finished its steps is skipped; a local run stopped before its end, or asked for more
 steps, goes on from its last checkpoint (``a2cer.py --resume``), so an interrupted sweep resumes where it
-stopped, long runs included. ``--table2`` runs the
+stopped, long runs included; Ctrl-C or a kill of the sweep stops its runs checkpointed. ``--table2`` runs the
 settings of the paper's Table II (``plots.TABLE2_GRIDS``) for each environment. The summary gives, per
 setting, how many seeds end at the threshold, the median steps to it over the seeds that reached it (the
 paper's Sec. III-C metric, a running average: ours over the last 100 episodes), the median and worst final

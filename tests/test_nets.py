@@ -194,7 +194,7 @@ def test_flatten_and_cnn_gradients():
     for k, p in net.params.items():
         if k.endswith(".b"):
             p += rng.standard_normal(p.shape)  # keep pre-activations off ReLU's kink
-    check_layer(net, rng.uniform(0, 1, (2, 11, 9, 2)), rng, "CNN", input_grad=False)  # observations need no dx
+    check_layer(net, rng.uniform(0, 255, (2, 11, 9, 2)), rng, "CNN", input_grad=False)  # pixels; they need no dx
 
 
 def test_nature_cnn_shapes():

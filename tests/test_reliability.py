@@ -302,7 +302,7 @@ def test_a_kill_while_a_run_starts_ends_it_in_one_line_with_its_workers(tmp_path
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)  # fmt: skip
     assert proc.stdout.readline() == "resetting\n"
-    out, err = procs.kill(proc, timeout=30, times=2)
+    out, err = procs.kill(proc, timeout=30, times=2)  # a worker left running would hold stderr open: a timeout
     assert (proc.returncode, err) == (128 + signal.SIGTERM, "a2cer.py: stopped by SIGTERM\n")
     assert not logdir.exists()  # nothing was written: the folder it made is removed again
 

@@ -20,7 +20,7 @@ import cli
 import runs
 from envs import InputError
 
-HELD: set[int] = set()  # the open LOCK files of this process's runs
+HELD: dict[int, str] = {}  # the open LOCK files of this process's runs: their paths
 
 
 @contextlib.contextmanager
@@ -33,20 +33,21 @@ def claim(config):
     checkpoint's folder can be written, and that it holds no earlier run unless --resume or --overwrite.
     Raises InputError saying what to do; folders it made are removed again if the run never starts.
     """
-    made, lock_path, held = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK"), []
+    made, lock_path = missing_folders(config.logdir), os.path.join(config.logdir, "LOCK")
+    save_lock, others = f"{config.save}.lock", set(HELD)  # others: the locks of other runs in this process
     if os.path.lexists(os.path.normpath(config.logdir)) and not os.path.isdir(config.logdir):
         raise InputError(f"--logdir {config.logdir} is a file, not a folder: choose another --logdir")
     try:
         try:
             os.makedirs(config.logdir, exist_ok=True)
-            hold(lock_path, config.logdir, held)
+            hold(lock_path, config.logdir)
         except OSError as e:
             raise InputError(f"cannot write the run folder {config.logdir}: {e.strerror}") from None
         check_save_name(config, lock_path)
-        save_lock, outside = f"{config.save}.lock", not runs.in_run_folder(config.save, config)
+        outside = not runs.in_run_folder(config.save, config)
         if outside:  # taken before check_save_owner: of two runs that race for one checkpoint, one sees the other
             try:
-                hold(save_lock, f"--save {config.save}", held)
+                hold(save_lock, f"--save {config.save}")
             except OSError as e:
                 raise InputError(f"--save {config.save}: cannot make its lock {save_lock} ({e.strerror})") from None
         elif is_locked(save_lock):
@@ -54,21 +55,20 @@ def claim(config):
         check_save_owner(config, outside)
         check_outputs(config)
         yield
-    finally:
-        for fd, path in reversed(held):
-            release(fd, path)
+    finally:  # the locks this claim took, read from HELD: a Ctrl-C just after take() recorded one cannot keep it
+        for fd, path in reversed([(fd, path) for fd, path in HELD.items() if fd not in others]):  # the last first
+            if path in (lock_path, save_lock):  # not another thread's claim of other paths
+                release(fd, path)
         for folder in made:  # deepest first: the folders this claim made, if nothing was written into them
             with contextlib.suppress(OSError):
                 os.rmdir(folder)
 
 
-def hold(lock_path: str, what: str, held: list) -> None:
-    """Take the lock ``lock_path`` of ``what`` (a folder or a checkpoint) into ``held``; InputError if a live run
+def hold(lock_path: str, what: str) -> None:
+    """Take the lock ``lock_path`` of ``what`` (a folder or a checkpoint) into ``HELD``; InputError if a live run
     holds it."""
-    fd = take(lock_path)
-    if fd is None:
+    if take(lock_path) is None:
         raise in_use(what, lock_path)
-    held.append((fd, lock_path))
 
 
 def in_use(what: str, lock_path: str) -> InputError:
@@ -171,7 +171,7 @@ def take(lock_path: str) -> int | None:
                 continue
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()}\n".encode())
-            HELD.add(fd)
+            HELD[fd] = lock_path
             return fd
         except FileNotFoundError:  # removed meanwhile
             continue
@@ -206,7 +206,7 @@ def release(fd: int, lock_path: str) -> None:
     with contextlib.suppress(OSError):  # a folder made read-only mid-run: its own error is the one shown
         if os.path.samestat(os.fstat(fd), os.stat(lock_path)):
             os.remove(lock_path)  # while locked: whoever locks the file next finds it gone (take)
-    HELD.discard(fd)
+    HELD.pop(fd)
     os.close(fd)
 
 

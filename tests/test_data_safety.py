@@ -167,6 +167,29 @@ def test_a_second_run_into_a_held_folder_is_refused(tmp_path):
     assert out.returncode == 0, out.stderr
 
 
+@pytest.mark.parametrize("outside", [False, True])
+def test_a_ctrl_c_just_after_a_lock_is_taken_leaves_the_folder_free(tmp_path, monkeypatch, outside):
+    """In a Python session a Ctrl-C that landed between lock.take and claim's record of the lock left the folder (or
+    the checkpoint) locked by the session itself until it ended: every later run there was refused."""
+    take, taken = lock.take, []
+
+    def take_then_ctrl_c(path):
+        taken.append(take(path))
+        if path.endswith(".lock" if outside else "LOCK"):
+            raise KeyboardInterrupt  # as if the Ctrl-C came in the next bytecode
+        return taken[-1]
+
+    (tmp_path / "elsewhere").mkdir()
+    save = str(tmp_path / "elsewhere" / "model.npz") if outside else ""
+    config = a2cer.preset_config("CartPole-v1", total_steps=80, quiet=True, logdir=str(tmp_path / "run"), save=save)
+    monkeypatch.setattr(lock, "take", take_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        a2cer.train(config)
+    monkeypatch.setattr(lock, "take", take)
+    assert taken and not any(fd in lock.HELD for fd in taken) and not (tmp_path / "run").exists()
+    assert a2cer.train(config)["steps"] == 80  # the folder and the checkpoint are free
+
+
 def test_a_stale_lock_of_a_killed_run_is_taken_over(run_folder):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()

@@ -56,9 +56,9 @@ def claim(config):
         check_outputs(config)
         yield
     finally:  # the locks this claim took, read from HELD: a Ctrl-C just after take() recorded one cannot keep it
-        for fd, path in reversed([(fd, path) for fd, path in HELD.items() if fd not in others]):  # the last first
-            if path in (lock_path, save_lock):  # not another thread's claim of other paths
-                release(fd, path)
+        mine = [(fd, path) for fd, path in HELD.items() if fd not in others and path in (lock_path, save_lock)]
+        for fd, path in reversed(mine):  # the last taken first; not another thread's claim of other paths
+            release(fd, path)
         for folder in made:  # deepest first: the folders this claim made, if nothing was written into them
             with contextlib.suppress(OSError):
                 os.rmdir(folder)

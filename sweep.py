@@ -129,6 +129,7 @@ def run_in_place(job: Job) -> tuple[int, dict[str, bytes]]:
 
 RUNNING: set[subprocess.Popen] = set()  # the local runs going on
 STOPPED: list[int] = []  # the signal that stops the sweep, once one has
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # handled by stop_runs
 
 
 def stop_runs(signum: int, _frame) -> None:
@@ -181,7 +182,7 @@ def run_ray(jobs: list[Job], address: str) -> Iterator[tuple[Job, int, dict[str,
         raise SystemExit("sweep.py: error: --ray needs Ray: pip install -r requirements-ray.txt") from None
     excludes = [".venv", "venv", "runs", ".git", "figures", "__pycache__", ".pytest_cache", ".ruff_cache"]
     runtime_env = {"working_dir": HERE, "excludes": excludes}
-    handlers = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}  # stop_runs (main)
+    handlers = {signum: signal.getsignal(signum) for signum in STOP_SIGNALS}  # stop_runs (main)
     ray.init(address=None if address == "local" else address, runtime_env=runtime_env, log_to_driver=False)
     for signum, handler in handlers.items():  # ray.init put its own in their place (SIGTERM: sys.exit(15))
         signal.signal(signum, handler)
@@ -446,12 +447,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    for signum in (signal.SIGINT, signal.SIGTERM):
+    for signum in STOP_SIGNALS:
         signal.signal(signum, stop_runs)
     try:
         sys.exit(main())
     except KeyboardInterrupt:  # the local runs stop, checkpointed once they have begun
-        for signum in (signal.SIGINT, signal.SIGTERM):  # its runs have ended: a later signal must not cut the exit
+        for signum in STOP_SIGNALS:  # its runs have ended: a later signal must not cut the exit
             signal.signal(signum, signal.SIG_IGN)
         signum = STOPPED[0] if STOPPED else signal.SIGINT
         how = "interrupted" if signum == signal.SIGINT else f"stopped by {signal.Signals(signum).name}"

@@ -89,6 +89,8 @@ def test_a_vector_env_that_does_not_autoreset_next_step_is_refused_and_closed(mo
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+WORKER_ENVS = "import numpy as np; from envs import Envs; e = Envs('CartPole-v1', 2, seed=0, workers=True); e.reset()"
+CUT_SHORT = "; e.env.step_async(np.zeros(2, dtype=np.int64)); e.env.parent_pipes[0].recv()"  # one result taken
 
 
 @pytest.mark.parametrize("cut_short", [False, True])
@@ -96,9 +98,7 @@ def test_a_process_whose_worker_envs_were_never_closed_still_ends(cut_short):
     """The workers ignore SIGTERM (the trainer checkpoints, then closes them): an Envs left open by an error or a
     Ctrl-C (bench.py has no stop handler) made multiprocessing wait for them at exit forever; and a step cut short
     (its results partly taken) made Gymnasium's own close wait for the rest forever. envs.kill_workers ends them."""
-    code = "import numpy as np; from envs import Envs; e = Envs('CartPole-v1', 2, seed=0, workers=True); e.reset()"
-    if cut_short:  # a step sent to the workers, one result taken, as when a Ctrl-C lands in step_wait
-        code += "; e.env.step_async(np.zeros(2, dtype=np.int64)); e.env.parent_pipes[0].recv()"
+    code = WORKER_ENVS + (CUT_SHORT if cut_short else "")  # as when a Ctrl-C lands in step_wait
     out = subprocess.run([sys.executable, "-c", code + "; raise SystemExit(3)"], cwd=ROOT, capture_output=True,
                          text=True, timeout=20)  # fmt: skip
     assert out.returncode == 3, out.stderr
@@ -150,9 +150,7 @@ def test_kill_workers_kills_every_worker_before_it_waits_for_one():
 def test_closing_an_envs_whose_step_was_cut_short_ends_its_workers():
     """A Ctrl-C or a kill inside a step (some results taken) then close(): Gymnasium's close waited forever for
     the results already taken."""
-    code = "import numpy as np; from envs import Envs; e = Envs('CartPole-v1', 2, seed=0, workers=True); e.reset()"
-    code += "; e.env.step_async(np.zeros(2, dtype=np.int64)); e.env.parent_pipes[0].recv(); e.close()"
-    code += "; print(all(not p.is_alive() for p in e.env.processes))"
+    code = WORKER_ENVS + CUT_SHORT + "; e.close(); print(all(not p.is_alive() for p in e.env.processes))"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert out.stdout.strip() == "True", out.stderr
 

@@ -8,15 +8,15 @@ one network (``nets.py``), so "synchronize thread-specific parameters" is implic
 
 1. every thread acts for ``t_max`` (``--nsteps``) steps, in lock-step: a trajectory may run on into the
    next episode, where Algorithm 1 stops at the terminal (the done flags cut R) -> ``collect``
-2. R <- V(s_t) (0 at a terminal), R <- r_i + gamma R backwards, before step 3:
-   the buffer stores each trajectory with its returns (Sec. III-B)  -> ``nstep_returns``, end of ``collect``
-3. the latest trajectory plus ``--sample`` past ones per thread form the minibatch (Sec. III-B); then
-   "Add the trajectory into replay buffer"                     -> ``minibatch``, ``update_once``, ``replay.py``
+2. R <- V(s_t) (0 at a terminal), R <- r_i + gamma R backwards, before step 3: the buffer stores each
+   trajectory with "the return" (Sec. III-B)                 -> ``nstep_returns``, end of ``collect``
+3. the latest trajectory plus ``--sample`` past ones per thread form the minibatch (Sec. III-B) -> ``minibatch``,
+   then "Add the trajectory into replay buffer" (Algorithm 1 adds first: here never drawn twice) -> ``update_once``
 4. the policy and value gradients of Algorithm 1 (with A2C's entropy bonus and clipping), averaged over the
    minibatch's steps, one RMSProp step ("Replay the mini-batch and update the network") -> ``learn``
 
-``train`` is the loop around them (``train(preset_config("CartPole-v1", total_steps=20_000, logdir="runs/py"))``).
-Beside it: ``runs.py`` run files, checkpoints; ``lock.py`` the run folder's lock; ``cli.py`` presets, checks, --help.
+``train`` is the loop around them (``train(preset_config("CartPole-v1", total_steps=20_000, logdir="runs/py"))``);
+``runs.py`` writes the run files and checkpoints, ``lock.py`` locks the folder, ``cli.py`` has presets, checks, --help.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from __future__ import annotations
 import os
 
 # BLAS threads, set before NumPy loads (the environment's count wins: BLAS_THREADS): one for the MLPs (bench.py: replay
-# 2.8x faster than with two on 2 cores), two for Atari's CNN (build); idle, they sleep at once, not after 2^28.
+# 2.8x faster than with two on 2 cores), two for Atari's CNN (build); an idle one sleeps after 2^4 cycles, not 2^28.
 BLAS_THREADS = os.environ.get("OPENBLAS_NUM_THREADS")
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_THREAD_TIMEOUT"):
     os.environ.setdefault(_var, "4" if _var == "OPENBLAS_THREAD_TIMEOUT" else "1")
@@ -76,11 +76,11 @@ class Config:
     sample: int = 0
     """Past trajectories replayed per thread and update, besides the latest one (at most --buffer)."""
     prioritized: bool = False
-    """Sample past trajectories by softmax(G / temperature), G their stored first-step R (replay.py), not uniformly."""
+    """Sample past trajectories by softmax(G / temperature), not uniformly; G: the stored R of their first step."""
     temperature: float = 1.0
     """Softmax temperature of prioritised sampling; large values approach uniform sampling."""
     correction: Literal["none", "vtrace", "recompute"] = "none"
-    """Targets of replayed data: none (stored, the paper), vtrace (IMPALA), recompute (the current V bootstraps)."""
+    """Targets of replayed data: none (the stored R: our reading of the paper), vtrace (IMPALA), recompute (V now)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes of each trunk; for Atari, the dense layers after the convolutions."""
     arch: Literal["shared", "separate"] = "separate"
@@ -299,8 +299,8 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
           passes: list | tuple = ()) -> dict:  # fmt: skip
     """The gradients of Algorithm 1 over the minibatch's valid steps (autoreset steps left out; none at all: no
     update, NaN statistics), with the targets of ``targets``, and one RMSProp step with clipping. A shared trunk's
-    A2C batch (the latest trajectory alone) reuses collect's forward ``passes`` (the same parameters and states)
-    for the loss; one with an autoreset step has fewer rows, whose products would round otherwise.
+    A2C batch (the latest trajectory alone) takes collect's ``passes`` as the loss's forward pass (the same numbers:
+    same parameters, same states), unless an autoreset step was left out: then a fresh pass, as the recorded runs.
     """
     obs, valid = envs.normalize_obs(batch.obs), batch.valid  # (N, M, T + 1, *obs_shape), (N, M, T)
     if not valid.any():  # --nsteps 1, every thread on an autoreset step: nothing to learn from, no update
@@ -403,7 +403,7 @@ def update_once(run: Run) -> tuple[list[tuple[float, int, int, int]], dict]:
     run.update += 1
     # Algorithm 1: "Reset gradient", "Synchronize thread-specific parameters": one shared network, gradients afresh
     t0, env_before = time.perf_counter(), run.envs.step_seconds
-    run.obs, episodes, passes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)  # + returns
+    run.obs, episodes, passes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)  # then R
     run.step += config.nenvs * config.nsteps
     t1 = time.perf_counter()
     batch = minibatch(run.seg, run.replay, run.rng, config)

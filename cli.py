@@ -50,7 +50,7 @@ ATARI_A2C = {"arch": "shared", "hidden": (512,), "rms_tf_like": True, "total_ste
 
 # Per-environment presets: applied by ``a2cer.preset_config`` and the CLI, any explicit flag overrides them.
 PRESETS: dict[str, dict] = {
-    # RL Baselines3 Zoo a2c.yml (n_envs 8, ent_coef 0.0), with the paper's lr decay to 0 and TensorFlow's
+    # RL Baselines3 Zoo a2c.yml (n_envs 8, ent_coef 0.0), with baselines' lr decay to 0 (PAPER) and TensorFlow's
     # RMSProp over 500k steps (docs/results.md, "The headline command"): tuned on seeds 11-15, it ended at a
     # running mean >= 475 on seeds 1-10, 10/10 with --buffer 10 --sample 5 and 10/10 with --buffer 0. At a
     # constant lr over 1M steps, replay with the Zoo settings collapsed on 7 of 10 seeds (6 ended near 9).

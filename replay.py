@@ -43,7 +43,7 @@ class Trajectories:
     truncated: np.ndarray  # (N, M, T) bool
     valid: np.ndarray  # (N, M, T) bool: False on the NEXT_STEP autoreset steps (never trained on)
     logp: np.ndarray  # (N, M, T) log mu(a|s) of the behaviour policy that acted
-    returns: np.ndarray  # (N, M, T) R computed when the trajectory was collected
+    returns: np.ndarray  # (N, M, T) Algorithm 1's R at each step, from collection time (not the episode's return)
 
     @classmethod
     def zeros(cls, n: int, m: int, t: int, envs: Envs) -> Trajectories:

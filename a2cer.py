@@ -9,7 +9,7 @@ one network (``nets.py``), so "synchronize thread-specific parameters" is implic
 1. every thread acts for ``t_max`` (``--nsteps``) steps, in lock-step: a trajectory may run on into the
    next episode, where Algorithm 1 stops at the terminal (the done flags cut R) -> ``collect``
 2. R <- V(s_t) (0 at a terminal), R <- r_i + gamma R backwards, before step 3: the buffer stores each
-   trajectory with "the return" (Sec. III-B)                 -> ``nstep_returns``, end of ``collect``
+   trajectory with "the return" (Sec. III-B)                 -> ``nstep_returns``, in ``update_once``
 3. the latest trajectory plus ``--sample`` past ones per thread form the minibatch (Sec. III-B) -> ``minibatch``,
    then "Add the trajectory into replay buffer" (Algorithm 1 adds first: here never drawn twice) -> ``update_once``
 4. the policy and value gradients of Algorithm 1 (with A2C's entropy bonus and clipping), averaged over the
@@ -212,14 +212,12 @@ def vtrace(
 
 def collect(
     envs: Envs, model: nets.ActorCritic, rng: np.random.Generator, obs: np.ndarray, seg: Trajectories,
-    step_count: int, config: Config,
-) -> tuple[np.ndarray, list[tuple[float, int, int, int]], list[tuple]]:  # fmt: skip
-    """Every thread acts for t_max steps ("Perform a_t according to policy pi(a_t|s_t; theta')").
-
-    Fills ``seg`` (M = 1) in place, including the returns (with ``config.gamma`` and ``gae_lambda``);
-    ``step_count`` is the env steps before it. -> (next observations, finished episodes as (return, length,
-    thread, total env steps at its end), the shared trunk's forward passes for ``ActorCritic.join_passes``).
-    """
+    step_count: int,
+) -> tuple[np.ndarray, list[tuple[float, int, int, int]], np.ndarray, list[tuple]]:  # fmt: skip
+    """Every thread acts for t_max steps ("Perform a_t according to policy pi(a_t|s_t; theta')"), filling ``seg``
+    (M = 1) in place but for its returns; ``step_count``: the env steps before. -> (next observations, finished
+    episodes as (return, length, thread, total env steps at its end), V(s_0) ... V(s_T) (N, T + 1) for the
+    returns, the shared trunk's forward passes for ``ActorCritic.join_passes``)."""
     nsteps, shared = seg.rewards.shape[2], model.arch == "shared"
     episodes, passes = [], []
     values = np.zeros((envs.num_envs, nsteps + 1)) if shared else None  # (N, T + 1): V(s_0) ... V(s_T)
@@ -244,10 +242,7 @@ def collect(
     else:
         all_obs = envs.normalize_obs(seg.obs[:, 0]).reshape(-1, *envs.obs_shape)  # (N (T + 1), *obs_shape)
         values = model.value(all_obs).reshape(-1, nsteps + 1)
-    seg.returns[:, 0] = nstep_returns(
-        seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], config.gamma, config.gae_lambda
-    )
-    return obs, episodes, passes
+    return obs, episodes, values, passes
 
 
 def minibatch(seg: Trajectories, replay: ReplayBuffer | None, rng: np.random.Generator, config: Config) -> Trajectories:
@@ -403,16 +398,21 @@ def update_once(run: Run) -> tuple[list[tuple[float, int, int, int]], dict]:
     run.update += 1
     # Algorithm 1: "Reset gradient", "Synchronize thread-specific parameters": one shared network, gradients afresh
     t0, env_before = time.perf_counter(), run.envs.step_seconds
-    run.obs, episodes, passes = collect(run.envs, run.model, run.rng, run.obs, run.seg, run.step, config)  # then R
+    seg = run.seg  # the latest trajectory of every thread: (N, 1, T, ...)
+    run.obs, episodes, values, passes = collect(run.envs, run.model, run.rng, run.obs, seg, run.step)
     run.step += config.nenvs * config.nsteps
+    # Algorithm 1: R <- V(s_t) (0 at a terminal), then R <- r_i + gamma R for i = t - 1 down to t_start
+    seg.returns[:, 0] = nstep_returns(
+        seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], config.gamma, config.gae_lambda
+    )
     t1 = time.perf_counter()
-    batch = minibatch(run.seg, run.replay, run.rng, config)
+    batch = minibatch(seg, run.replay, run.rng, config)
     if run.replay is not None:
-        run.replay.add(run.seg)  # Algorithm 1: "Add the trajectory into replay buffer" (after the draw: distinct)
+        run.replay.add(seg)  # Algorithm 1: "Add the trajectory into replay buffer" (after the draw: distinct)
     t2 = time.perf_counter()
     run.opt.lr = learning_rate(config, run.update, run.n_updates)
     stats = learn(run.model, run.opt, run.envs, batch, config, passes)  # "Replay the mini-batch and update the network"
-    run.envs.update_obs_stats(run.seg.obs[:, 0, :-1])  # (N, T, *obs_shape); after learn, which normalised as acting
+    run.envs.update_obs_stats(seg.obs[:, 0, :-1])  # (N, T, *obs_shape); after learn, which normalised as acting
     t3 = time.perf_counter()
     env_seconds = run.envs.step_seconds - env_before
     for phase, seconds in zip(PHASES, (t1 - t0 - env_seconds, env_seconds, t2 - t1, t3 - t2), strict=True):

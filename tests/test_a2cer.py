@@ -404,7 +404,7 @@ def test_gaussian_actions_are_clipped_before_stepping_but_stored_unclipped():
     rng = np.random.default_rng(0)
     model = nets.ActorCritic(envs.obs_shape[0], "continuous", envs.action_dim, rng, log_std_init=3.0)
     seg = Trajectories.zeros(2, 1, 5, envs)
-    a2cer.collect(envs, model, rng, envs.reset(), seg, 0, Config())
+    a2cer.collect(envs, model, rng, envs.reset(), seg, 0)
     assert np.abs(seg.actions).max() > 3.0  # exp(3) = 20: samples far outside [-3, 3]
     assert np.abs(np.array(sent)).max() <= 3.0
     np.testing.assert_allclose(np.array(sent), np.clip(seg.actions[:, 0].transpose(1, 0, 2), -3, 3))
@@ -871,7 +871,7 @@ def test_on_policy_every_correction_is_the_papers_update(correction, lam, arch):
         rng = np.random.default_rng(3)
         envs, model = a2cer.build(config, rng)
         seg = Trajectories.zeros(4, 1, 8, envs)
-        a2cer.collect(envs, model, rng, envs.reset(), seg, 0, config)
+        collect_with_returns(envs, model, rng, envs.reset(), seg, config)
         opt = a2cer.make_optimizer(model, config)
         a2cer.learn(model, opt, envs, seg, dataclasses.replace(config, correction=target, buffer=1, sample=1))
         params.append(model.flat_params.copy())
@@ -891,12 +891,21 @@ def loss_calls(monkeypatch):
     return calls
 
 
+def collect_with_returns(envs, model, rng, obs, seg, config):
+    """``a2cer.collect`` and the returns ``update_once`` stores after it. -> (next observations, forward passes)."""
+    obs, _, values, passes = a2cer.collect(envs, model, rng, obs, seg, 0)
+    seg.returns[:, 0] = a2cer.nstep_returns(
+        seg.rewards[:, 0], values, seg.terminated[:, 0], seg.truncated[:, 0], config.gamma, config.gae_lambda
+    )
+    return obs, passes
+
+
 def collected(config, nenvs=4, nsteps=8):
     """A freshly collected segment: (envs, model, seg)."""
     rng = np.random.default_rng(3)
     envs, model = a2cer.build(config, rng)
     seg = Trajectories.zeros(nenvs, 1, nsteps, envs)
-    a2cer.collect(envs, model, rng, envs.reset(), seg, 0, config)
+    collect_with_returns(envs, model, rng, envs.reset(), seg, config)
     return envs, model, seg
 
 
@@ -930,7 +939,7 @@ def test_a2c_learns_on_its_acting_passes_as_on_a_second_pass(monkeypatch):
     monkeypatch.setattr(model, "forward", lambda x: forwards.append(len(x)) or real_forward(x))
     seen = set()
     while seen != {True, False}:  # a batch with every row valid, and one with an autoreset row
-        obs, _, passes = a2cer.collect(envs, model, rng, obs, seg, 0, config)
+        obs, passes = collect_with_returns(envs, model, rng, obs, seg, config)
         assert len(passes) == 5 and forwards == 5 * [4]  # the acting passes, one per step
         start, forwards[:] = model.flat_params.copy(), []
         for reuse in (True, False):
@@ -994,7 +1003,7 @@ def test_recompute_moves_the_target_by_the_critics_change_at_the_bootstrap(monke
     rng = np.random.default_rng(0)
     envs, model = a2cer.build(config, rng)
     seg = Trajectories.zeros(2, 1, 5, envs)
-    a2cer.collect(envs, model, rng, envs.reset(), seg, 0, config)
+    collect_with_returns(envs, model, rng, envs.reset(), seg, config)
     assert not (seg.terminated | seg.truncated).any()
     model.params["v_head.b"][...] += 0.75  # another critic: every value 0.75 higher
     calls = loss_calls(monkeypatch)

@@ -62,13 +62,15 @@ class RunDirError(ValueError):
 
 
 def read_monitor(run_dir: str) -> tuple[np.ndarray, np.ndarray]:
-    """(steps, returns) of every finished episode of a run, sorted by the step at which it ended."""
+    """(steps, returns) of every finished episode of a run, sorted by the step at which it ended; a last row cut
+    short (a full disk or a kill while the run wrote it: no newline at its end) is left out, as --resume drops it."""
     path = os.path.join(run_dir, "monitor.csv")
     if not os.path.isfile(path):
         raise not_a_run(run_dir, "monitor.csv")
     try:
         with open(path) as f:
-            lines = f.read().splitlines()  # UnicodeDecodeError (a ValueError): not a text file
+            text = f.read()  # UnicodeDecodeError (a ValueError): not a text file
+        lines = text.splitlines()[: None if text.endswith("\n") or text.count("\n") < 2 else -1]
         header = lines[1].split(",") if len(lines) > 1 else []
         if not lines[0].startswith("#") or not {"r", "step"} <= set(header):
             raise ValueError("not in the Monitor format: a #{...} line, then r,l,t,thread,step")

@@ -333,7 +333,8 @@ def summarise(jobs: list[Job], threshold: Callable[[str], float | None], window:
 
 def merge_summaries(old: str, new: str) -> str:
     """``new`` (``summarise``'s tables) with what ``old``, the summary.md of earlier sweeps into the same OUT,
-    holds beyond it: the tables of other envs and, in an env of both, the rows of other settings."""
+    holds beyond it: the text before its first table (notes), the tables of other envs and, in an env of both,
+    the rows of other settings."""
 
     def tables(text: str) -> dict[str, list[str]]:  # env -> "### env ...", "", header, "|---|", one row a setting
         return {block.split(" (")[0]: ("### " + block).rstrip("\n").split("\n") for block in text.split("### ")[1:]}
@@ -342,7 +343,8 @@ def merge_summaries(old: str, new: str) -> str:
     for env, lines in tables(new).items():
         settings = {row.split(" | ")[0] for row in lines[4:]}
         merged[env] = lines + [row for row in merged.get(env, [])[4:] if row.split(" | ")[0] not in settings]
-    return "\n\n".join("\n".join(lines) for lines in merged.values()) + "\n"
+    notes = old.split("### ")[0].strip()
+    return "\n\n".join([*([notes] if notes else []), *("\n".join(lines) for lines in merged.values())]) + "\n"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -375,8 +377,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--ray", metavar="ADDRESS", help="run on the Ray cluster at ADDRESS ('local': start one)")
     args = parser.parse_args(argv)
-    if args.workers < 1:
-        parser.error(f"--workers must be at least 1, got {args.workers}")
+    for name in ("workers", "window"):  # a window below 1 would fail only once every run has trained
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
     if args.table2:
         unknown = sorted(set(args.envs or []) - set(plots.TABLE2_ENVS))
         if unknown or args.setting:

@@ -358,10 +358,14 @@ def test_a_resume_refused_for_a_broken_log_writes_nothing(run_folder, broken):
     assert files_of(run_folder) == before  # config.json gained no resumed part, the other log kept its rows
 
 
-def test_resume_drops_a_row_cut_short_by_a_full_disk(run_folder):
+def test_plots_and_resume_drop_a_row_cut_short_by_a_full_disk(run_folder):
     monitor = run_folder / "monitor.csv"
     rows = monitor.read_text().splitlines()
-    monitor.write_text("\n".join(rows) + "\n" + rows[-1][: len(rows[-1]) // 2])  # no newline: a torn row
+    steps, returns = plots.read_monitor(str(run_folder))
+    cut = "14,14,0.480,6,144"  # a row whose step (14,368, say) lost its last digits: five fields still
+    for torn in (rows[-1][: len(rows[-1]) // 2], cut):  # no newline: a torn row, read as if it were not there
+        monitor.write_text("\n".join(rows) + "\n" + torn)
+        np.testing.assert_array_equal(np.stack(plots.read_monitor(str(run_folder))), np.stack([steps, returns]))
     out = cli("--resume", str(run_folder), "--total-steps", "800", "--quiet")
     assert out.returncode == 0, out.stderr
     lines = monitor.read_text().splitlines()
@@ -562,6 +566,8 @@ def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):
         (["plots.py", "RUN", "-o", "/proc/curves.png"], "cannot write /proc/curves.png"),  # found after drawing
         (["plots.py", "NORUN"], "none/run: no such folder"),  # not "cannot write none/run/curves.png"
         (["bench.py", "--nenvs", "0"], "--nenvs must be above 0"),  # ZeroDivisionError
+        (["sweep.py", "--out", "OUT", "--env", "CartPole-v1", "--setting=--buffer=0", "--total-steps", "400",
+          "--window", "0"], "--window must be at least 1, got 0"),  # an IndexError once every run had trained
         (["bench.py", "--repeats", "0"], "--repeats must be above 0"),  # IndexError
         (["bench.py", "--env", "CartPole-v1", "Foo-v1", "--json"], "unknown environment id 'Foo-v1'"),  # timed CartPole
     ],

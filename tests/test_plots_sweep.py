@@ -358,14 +358,15 @@ def test_a_second_sweep_into_the_same_out_keeps_the_summary_rows_of_the_first(tm
     run_sweep(tmp_path / "s", capsys)
     other_env = "### Hopper-v5 (threshold 1000.0)\n\n| setting | header |\n|---|---|\n| `--buffer 0` | 1/3 |\n"
     summary = tmp_path / "s" / "summary.md"
-    summary.write_text(summary.read_text() + "\n" + other_env)  # as an earlier sweep of another env leaves it
+    notes = "# My sweep\n\nNotes written by hand above the tables."
+    summary.write_text(f"{notes}\n\n{summary.read_text()}\n{other_env}")  # as an earlier sweep of another env leaves it
     args = ["--out", str(tmp_path / "s"), "--env", "CartPole-v1", "--setting", "--buffer 3 --sample 1", "--seeds", "1"]
     assert sweep.main([*args, "--total-steps", "600", "--threshold", "20"]) == 0
     out, kept = capsys.readouterr().out, summary.read_text()
     assert "`--buffer 3 --sample 1`" in out and "`--buffer 0`" not in out  # it prints its own runs
     rows = [line.split(" | ")[0] for line in kept.splitlines() if line.startswith("| `")]
     assert rows == ["| `--buffer 3 --sample 1`", "| `--buffer 0`", "| `--buffer 2 --sample 1`", "| `--buffer 0`"]
-    assert kept.endswith(other_env)
+    assert kept.startswith(notes + "\n\n### CartPole-v1") and kept.endswith(other_env)
 
 
 def test_a_sweep_asked_for_more_steps_goes_on_from_the_checkpoints_and_restarts_runs_without_one(tmp_path, capsys):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import os
 import stat
 import time
@@ -100,7 +101,8 @@ def check_save_owner(config, outside: bool) -> None:
     outside the run's folder, in another run's."""
     folder, owner = os.path.dirname(os.path.abspath(config.save)), None
     if outside and (os.path.isfile(os.path.join(folder, "config.json")) or is_locked(os.path.join(folder, "LOCK"))):
-        raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
+        if not (config.resume and writes_to(config.save, config.logdir)):  # a run made there since: this one goes on
+            raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
     if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
         with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it
             owner = runs.checkpoint_owner(runs.read_checkpoint_config(config.save))
@@ -108,6 +110,15 @@ def check_save_owner(config, outside: bool) -> None:
     if owner and os.path.realpath(owner) != os.path.realpath(config.logdir) and (outside or saves_to(owner, config)):
         other = "--save" if outside else "--logdir"  # inside: the folder's default checkpoint, most likely
         raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another {other}")
+
+
+def writes_to(checkpoint: str, logdir: str) -> bool:
+    """Whether ``checkpoint`` is the checkpoint of the run in ``logdir`` (by the folder its config names)."""
+    try:
+        owner = runs.checkpoint_owner(runs.read_checkpoint_config(checkpoint))
+    except (InputError, KeyError, TypeError):
+        return False
+    return os.path.realpath(owner) == os.path.realpath(logdir)
 
 
 def saves_to(logdir: str, config) -> bool:
@@ -125,6 +136,10 @@ def check_outputs(config) -> None:
             raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save}")
         return
     existing = [p for p in runs.output_paths(config) if os.path.exists(p)]
+    if set(existing) - {config.save} and not is_run_config(os.path.join(config.logdir, "config.json")):
+        names = ", ".join(os.path.basename(p) for p in existing if p != config.save)  # a run writes config.json first
+        raise InputError(f"{config.logdir} holds files of the names a run writes ({names}) but no run's config.json: "
+                         "move them away or choose another --logdir")  # fmt: skip
     if existing == [config.save] and not config.overwrite:  # an empty folder, but a file where the checkpoint goes
         raise InputError(f"--save {config.save} exists already: --overwrite replaces it, or choose another --save")
     if existing and not config.overwrite:
@@ -132,6 +147,15 @@ def check_outputs(config) -> None:
             f"{config.logdir} already holds a run: pass --resume {cli.typed_path(config.logdir)} to continue it, "
             "--overwrite to replace it, or choose another --logdir"
         )
+
+
+def is_run_config(path: str) -> bool:
+    """Whether ``path`` is a run's config.json (a JSON object with its ``config`` block), not another file so named."""
+    try:
+        with open(path) as f:
+            return isinstance(json.load(f).get("config"), dict)
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def take(lock_path: str) -> int | None:

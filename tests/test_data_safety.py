@@ -874,3 +874,39 @@ def test_a_file_where_a_checkpoints_lock_goes_is_kept_and_a_save_named_like_a_lo
     assert notes.read_text() == "notes\n" and not (tmp_path / "z").exists()
     out = cli("--total-steps", "400", "--logdir", str(tmp_path / "z"), "--save", str(notes) + "2.lock")
     assert_one_line_error(out, "is one of the run's own files or a lock's: name another")
+
+
+@pytest.mark.parametrize("flags", [[], ["--overwrite"]])
+def test_a_folder_of_other_files_with_a_runs_file_names_is_not_taken_for_a_run(tmp_path, flags):
+    # A project folder with its own config.json and progress.csv: not "already holds a run" (whose --overwrite
+    # deleted both), but refused before anything is written or removed. A run's config.json is kept as such.
+    folder = tmp_path / "proj"
+    folder.mkdir()
+    (folder / "config.json").write_text('{"lr": 0.1}\n')
+    (folder / "progress.csv").write_text("epoch,loss\n1,0.5\n")
+    before = files_of(folder)
+    out = cli("--total-steps", "400", "--logdir", str(folder), "--quiet", *flags)
+    assert_one_line_error(out, "holds files of the names a run writes (config.json, progress.csv) but no run's")
+    assert files_of(folder) == before
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "run"), "--quiet")
+    assert out.returncode == 0, out.stderr
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "run"), "--quiet", *flags)
+    assert out.returncode == (0 if flags else 2) and ("already holds a run" in out.stderr) != bool(flags)
+
+
+def test_a_run_made_where_anothers_checkpoint_lies_leaves_that_run_resumable(tmp_path):
+    # Run a saves outside its folder, in shared/; then a run is made in shared/. a goes on (its checkpoint is its
+    # own), writing only that checkpoint there; a new run's --save into shared/ is still refused.
+    (tmp_path / "shared").mkdir()
+    ckpt = tmp_path / "shared" / "ck.npz"
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "a"), "--save", str(ckpt), "--quiet")
+    assert out.returncode == 0, out.stderr
+    out = cli("--total-steps", "400", "--seed", "2", "--logdir", str(tmp_path / "shared"), "--quiet")
+    assert out.returncode == 0, out.stderr
+    before = {k: v for k, v in files_of(tmp_path / "shared").items() if k != "ck.npz"}
+    out = cli("--resume", str(tmp_path / "a"), "--total-steps", "800", "--quiet")
+    assert out.returncode == 0, out.stderr
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["steps"] == 800
+    assert {k: v for k, v in files_of(tmp_path / "shared").items() if k != "ck.npz"} == before
+    out = cli("--total-steps", "400", "--logdir", str(tmp_path / "c"), "--save", str(tmp_path / "shared" / "c.npz"))
+    assert_one_line_error(out, "is in the folder of another run")

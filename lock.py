@@ -130,7 +130,10 @@ def saves_to(logdir: str, config) -> bool:
 
 
 def check_outputs(config) -> None:
-    """Refuse a folder that holds an earlier run, unless --resume (which needs its checkpoint) or --overwrite."""
+    """Refuse a folder that holds an earlier run, unless --resume (which needs its checkpoint) or --overwrite, and a
+    folder where the run writes a file (found before --overwrite removes the other files, or a resume trains)."""
+    if folders := [p for p in runs.output_paths(config) if os.path.isdir(p)]:
+        raise InputError(f"{folders[0]} is a folder, where the run writes a file: move it away")
     if config.resume:
         if not os.path.isfile(config.save):
             raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save}")

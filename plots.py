@@ -280,11 +280,14 @@ def legend_inches(panels: list[dict[str, list[str]]]) -> float:
 
 
 def unwritable(path: str) -> str | None:
-    """Why no file can be made beside ``path`` (its folder's error: missing, read-only, full), or None if one can."""
-    probe = os.path.join(os.path.dirname(os.path.abspath(path)), f".a2cer-probe{os.getpid()}")
+    """Why ``path``'s temporary file (``via_temporary``'s name, the longest a write uses) cannot be made (its folder
+    missing, read-only or full, the name too long), or None if it can; the probe is removed at once."""
+    probe = f"{os.path.abspath(path)}.tmp{os.getpid()}{os.path.splitext(path)[1]}"
     try:
-        open(probe, "w").close()
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))  # never opens a file already there
         os.remove(probe)
+    except FileExistsError:
+        return None
     except OSError as e:
         return e.strerror or str(e)
     return None

@@ -84,10 +84,11 @@ def test_overwrite_removes_nothing_when_a_check_fails(run_folder, tmp_path, flag
         (["--logdir", "/dev/null/run"], "cannot write the run folder /dev/null/run"),
         (["--save", "/proc/a2cer-test/model.npz"], "--save /proc/a2cer-test/model.npz: cannot write"),
         (["--save", "NEW/no/such/folder/model.npz"], "cannot write to"),
+        (["--save", f"TMP/{'m' * 246}.npz"], "(File name too long)"),  # its temporary file's name: found at the end
     ],
 )
 def test_unwritable_paths_are_refused_before_training(tmp_path, flags, message):
-    flags = [f.replace("NEW", str(tmp_path / "new")) for f in flags]
+    flags = [f.replace("NEW", str(tmp_path / "new")).replace("TMP", str(tmp_path)) for f in flags]
     start = time.time()
     out = cli(*flags, "--total-steps", "400000")  # would train for many seconds
     assert_one_line_error(out, message)
@@ -313,6 +314,18 @@ def test_save_as_a_folder_or_a_file_of_the_run_is_refused_and_overwrite_removes_
     assert_one_line_error(out, message)
     (run_folder / "sub").rmdir()
     assert files_of(run_folder) == before
+
+
+@pytest.mark.parametrize("flags", [["--overwrite"], ["--resume", "RUN", "--total-steps", "800"]])
+def test_a_folder_where_the_run_writes_a_file_is_refused_before_anything_is_removed_or_trained(run_folder, flags):
+    (run_folder / "summary.json").unlink()
+    (run_folder / "summary.json").mkdir()  # --overwrite removed the other files, then failed; a resume trained first
+    files = lambda: {p: (run_folder / p).read_bytes() for p in os.listdir(run_folder) if p != "summary.json"}  # noqa: E731
+    before = files()
+    flags = [str(run_folder) if f == "RUN" else f for f in flags]
+    out = cli("--total-steps", "400", "--logdir", str(run_folder), *flags)
+    assert_one_line_error(out, f"{run_folder / 'summary.json'} is a folder, where the run writes a file")
+    assert files() == before and (run_folder / "summary.json").is_dir() and "step" not in out.stdout
 
 
 def test_save_into_the_folder_of_another_run_is_refused(run_folder, tmp_path):

@@ -136,7 +136,8 @@ def check_outputs(config) -> None:
         raise InputError(f"{folders[0]} is a folder, where the run writes a file: move it away")
     if config.resume:
         if not os.path.isfile(config.save):
-            raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save}")
+            raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save} (stopped before its "
+                             "first?): its command with --overwrite starts it afresh")  # fmt: skip
         return
     existing = [p for p in runs.output_paths(config) if os.path.exists(p)]
     if set(existing) - {config.save} and not is_run_config(os.path.join(config.logdir, "config.json")):
@@ -146,6 +147,13 @@ def check_outputs(config) -> None:
     if existing == [config.save] and not config.overwrite:  # an empty folder, but a file where the checkpoint goes
         raise InputError(f"--save {config.save} exists already: --overwrite replaces it, or choose another --save")
     if existing and not config.overwrite:
+        try:
+            checkpoint = runs.stored_settings(config.logdir, {})["save"]  # the run's, whatever this --save is
+        except InputError:
+            checkpoint = config.save
+        if not os.path.isfile(checkpoint):  # --resume would be refused
+            raise InputError(f"{config.logdir} holds a run stopped before its first checkpoint: --overwrite starts "
+                             "it afresh, or choose another --logdir")  # fmt: skip
         raise InputError(
             f"{config.logdir} already holds a run: pass --resume {cli.typed_path(config.logdir)} to continue it, "
             "--overwrite to replace it, or choose another --logdir"

@@ -923,3 +923,17 @@ def test_a_run_made_where_anothers_checkpoint_lies_leaves_that_run_resumable(tmp
     assert {k: v for k, v in files_of(tmp_path / "shared").items() if k != "ck.npz"} == before
     out = cli("--total-steps", "400", "--logdir", str(tmp_path / "c"), "--save", str(tmp_path / "shared" / "c.npz"))
     assert_one_line_error(out, "is in the folder of another run")
+
+
+def test_a_run_stopped_before_its_first_checkpoint_is_not_sent_to_resume(run_folder):
+    # A kill -9 before the first checkpoint: the same command said "pass --resume", which said "it has no checkpoint"
+    # and nothing more. Both now name --overwrite; a run with its checkpoint is still sent to --resume.
+    out = cli("--total-steps", "400", "--logdir", str(run_folder), "--save", str(run_folder / "other.npz"))
+    assert_one_line_error(out, "already holds a run: pass --resume")  # its own checkpoint is there
+    (run_folder / "model.npz").unlink()
+    before = files_of(run_folder)
+    out = cli("--total-steps", "400", "--logdir", str(run_folder))
+    assert_one_line_error(out, "holds a run stopped before its first checkpoint: --overwrite starts it afresh")
+    out = cli("--resume", str(run_folder))
+    assert_one_line_error(out, "(stopped before its first?): its command with --overwrite starts it afresh")
+    assert files_of(run_folder) == before

@@ -394,11 +394,10 @@ def update_once(run: Run) -> tuple[list[tuple[float, int, int, int]], dict]:
 
     -> (the episodes that ended, as ``collect`` gives them; the loss statistics of ``learn``).
     """
-    config, clock = run.config, run.seconds
+    config, clock, seg = run.config, run.seconds, run.seg  # seg: the latest trajectory of every thread (N, 1, T, ...)
     run.update += 1
     # Algorithm 1: "Reset gradient", "Synchronize thread-specific parameters": one shared network, gradients afresh
     t0, env_before = time.perf_counter(), run.envs.step_seconds
-    seg = run.seg  # the latest trajectory of every thread: (N, 1, T, ...)
     run.obs, episodes, values, passes = collect(run.envs, run.model, run.rng, run.obs, seg, run.step)
     run.step += config.nenvs * config.nsteps
     # Algorithm 1: R <- V(s_t) (0 at a terminal), then R <- r_i + gamma R for i = t - 1 down to t_start
@@ -480,6 +479,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             config = preset_config(**args)
         if episodes is not None:
+            cli.validate(config)  # the flags given with --eval (--seed, --nenvs ...)
             path, env = config.load or resolve(config).save, args.get("env")
             evaluation.report(path, episodes, gif, lambda n: load_policy(path, n, config.seed, env))
             return 0

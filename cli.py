@@ -287,7 +287,7 @@ def parse(config_cls: type, argv: list[str] | None) -> tuple[dict, str | None, i
     episodes, gif = args.pop("eval", None), args.pop("record", None)
     if gif and episodes is None:
         raise InputError("--record goes with --eval: python a2cer.py --load MODEL --eval 1 --record FILE.gif")
-    if gif and not gif.lower().endswith(".gif"):
+    if gif and os.path.splitext(gif)[1].lower() != ".gif":  # not ".gif" alone, a name with no extension
         raise InputError(f"--record writes an animated GIF: give a FILE.gif, not {gif}")
     if episodes is not None and episodes < 1:
         raise InputError(f"--eval needs 1 or more episodes, got {episodes}")

@@ -572,6 +572,8 @@ def test_a_lock_gone_or_taken_over_mid_run_is_left_alone(tmp_path):
     [
         (["a2cer.py", "--seed", "-5"], "--seed must be 0 or more, got -5"),
         (["a2cer.py", "--load", "MODEL", "--eval", "1", "--record", "FOLDER"], "is a folder: name a file"),
+        (["a2cer.py", "--load", "MODEL", "--eval", "1", "--record", ".gif"], "give a FILE.gif"),  # after the episodes
+        (["a2cer.py", "--load", "MODEL", "--eval", "1", "--seed", "-1"], "--seed must be 0 or more"),  # a ValueError
         (["sweep.py", "--out", "OUT", "--env", "CartPole-v1", "--total-steps", "400", "--setting", "--buffer '5"],
          "cannot split"),
         (["plots.py", "RUN", "-o", "curves.csv"], "give a .png, .pdf, .svg or .jpg file"),

@@ -98,15 +98,21 @@ def not_a_run(run_dir: str, missing: str) -> RunDirError:
 
 
 def read_config(run_dir: str) -> dict:
-    """The ``config`` block of a run's config.json."""
+    """The ``config`` block of a run's config.json, with the fields a table or legend names (env, seed, buffer,
+    sample)."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.isfile(path):
         raise not_a_run(run_dir, "config.json")
     try:
         with open(path) as f:
-            return json.load(f)["config"]
-    except (OSError, ValueError, KeyError) as e:
+            config = json.load(f)["config"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
         raise RunDirError(f"{run_dir}: cannot read config.json ({type(e).__name__}: {e})") from None
+    missing = [k for k in ("env", "seed", "buffer", "sample") if k not in config] if isinstance(config, dict) else []
+    if missing or not isinstance(config, dict):
+        what = f"has no {', '.join(missing)}" if missing else "has no config block"
+        raise RunDirError(f"{run_dir}: config.json {what}: not a run's, or edited by hand")
+    return config
 
 
 def running_mean(returns: np.ndarray, window: int = 100) -> np.ndarray:

@@ -79,7 +79,7 @@ def finished(job: Job) -> bool:
         with open(os.path.join(job.run_dir, "summary.json")) as f:
             summary = json.load(f)
         return not summary["interrupted"] and summary["steps"] >= int(total_steps(job))
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):  # TypeError: a summary edited by hand ([], "steps": "x")
         return False
 
 
@@ -289,7 +289,7 @@ def wall_seconds(run_dir: str) -> float:
             summary = json.load(f)
         total = summary.get("seconds_total", summary["seconds"])
         return np.nan if total is None else float(total)
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return np.nan
 
 
@@ -418,6 +418,15 @@ def threshold(args: argparse.Namespace) -> Callable[[str], float | None]:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    try:
+        return sweep(args)
+    except plots.RunDirError as e:  # a run's monitor.csv or config.json unreadable (edited by hand, a full disk)
+        print(f"sweep.py: error: {e}", file=sys.stderr)
+        return 2
+
+
+def sweep(args: argparse.Namespace) -> int:
+    """Run the sweep's unfinished runs (or, with --summary, none), then print and store its summary. -> exit code."""
     all_jobs = make_jobs(args)
     if message := bad_job(all_jobs):
         print(f"sweep.py: error: {message}", file=sys.stderr)

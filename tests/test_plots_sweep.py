@@ -589,3 +589,26 @@ def test_a_sweep_file_that_cannot_be_stored_leaves_no_temporary_file(tmp_path):
     with pytest.raises(OSError):
         sweep.store(str(tmp_path / "run"), {"config.json": b"{}", "summary.json": b"{}"})
     assert sorted(os.listdir(tmp_path / "run")) == ["config.json", "summary.json"]  # no .tmp left beside them
+
+
+def test_run_files_edited_by_hand_are_one_line_errors_in_sweep_and_plots(tmp_path, capsys):
+    # A binary monitor.csv was an uncaught RunDirError in sweep.py --summary, a summary.json of [] a TypeError, a
+    # config.json without buffer or with "config": null a KeyError or TypeError in plots.py.
+    run_sweep(tmp_path / "s", capsys)
+    base = tmp_path / "s" / "CartPole-v1"
+    (base / "buffer_2_sample_1__seed1" / "summary.json").write_text("[]")
+    rc, out = run_sweep(tmp_path / "s", capsys, "--summary")
+    assert rc == 0 and "1 runs to do (1 already finished)" in out  # not finished: a resume would redo it
+    (base / "buffer_0__seed1" / "monitor.csv").write_bytes(b"\xff\xfe")
+    args = ["--out", str(tmp_path / "s"), "--env", "CartPole-v1", "--setting", "--buffer 0", "--seeds", "1"]
+    rc = sweep.main([*args, "--total-steps", "600", "--summary"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("sweep.py: error: ") and "malformed monitor.csv" in err and err.count("\n") == 1
+    run = base / "buffer_2_sample_1__seed1"
+    doc = json.loads((run / "config.json").read_text())
+    no_buffer = {k: v for k, v in doc["config"].items() if k != "buffer"}
+    for config, message in ((None, "has no config block"), (no_buffer, "config.json has no buffer")):
+        (run / "config.json").write_text(json.dumps({**doc, "config": config}))
+        assert plots.main([str(run), "-o", str(tmp_path / "c.png")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and not (tmp_path / "c.png").exists()

@@ -255,11 +255,33 @@ RESUME_OVERRIDES = {"total_steps", "quiet", "log_interval", "save_interval"}
 
 def config_from_dict(config_cls: type, stored: dict, **overrides):
     """A ``config_cls`` (a2cer.Config) from a config.json or checkpoint dict (lists back to tuples), with
-    ``overrides``; fields of another version of the project are left out, missing ones get their defaults."""
-    known = {f.name for f in dataclasses.fields(config_cls)}
-    values = {k: v for k, v in stored.items() if k in known}
+    ``overrides``; fields of another version of the project are left out, missing ones get their defaults.
+    InputError for a value not of its field's type (a file edited by hand): ``validate`` checks the ranges."""
+    if not isinstance(stored, dict):
+        raise InputError(f"the stored settings are {type(stored).__name__}, not a dict of them: edited by hand?")
+    fields = {f.name: f.default for f in dataclasses.fields(config_cls)}
+    values = {k: v for k, v in stored.items() if k in fields}
+    for k, v in values.items():
+        if not of_type(v, fields[k]):
+            raise InputError(f"the stored {k} is {v!r}, not of type {type(fields[k]).__name__}: edited by hand?")
     values["hidden"] = tuple(values.get("hidden", config_cls.hidden))
     return config_cls(**{**values, **overrides})
+
+
+def of_type(value, default) -> bool:
+    """Whether a stored ``value`` fits a field whose default is ``default`` (a float field takes an int; a
+    field defaulting to None takes a bool, as ``norm_obs``; a tuple one a list of ints, as JSON gives it)."""
+    if isinstance(default, tuple):
+        return isinstance(value, list | tuple) and all(isinstance(x, int) and not isinstance(x, bool) for x in value)
+    if default is None or isinstance(default, bool):
+        return value is None and default is None or isinstance(value, bool)
+    if isinstance(default, int | float):
+        return (
+            isinstance(value, int | float)
+            and not isinstance(value, bool)
+            and (isinstance(default, float) or isinstance(value, int))
+        )
+    return isinstance(value, type(default))
 
 
 def differing_settings(stored: dict, config) -> list[tuple[str, object, object]]:

@@ -375,7 +375,7 @@ def stored_settings(logdir: str, overrides: dict) -> dict:
         stored, base = doc["config"], doc.get("cwd") or os.getcwd()  # base: where its relative paths started
         first = os.path.join(base, stored.get("logdir") or ".")
         save = os.path.normpath(os.path.join(base, stored.get("save") or os.path.join(first, "model.npz")))
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:  # AttributeError: "config": null
         raise InputError(f"cannot resume {logdir}: no readable config.json ({type(e).__name__}: {e})") from None
     inside = os.path.relpath(save, first)
     save = os.path.join(logdir, inside) if not inside.startswith("..") else save  # the folder's own moves with it

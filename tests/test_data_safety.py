@@ -939,3 +939,26 @@ def test_a_run_stopped_before_its_first_checkpoint_is_not_sent_to_resume(run_fol
     out = cli("--resume", str(run_folder))
     assert_one_line_error(out, "(stopped before its first?): its command with --overwrite starts it afresh")
     assert files_of(run_folder) == before
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        ({"config": None}, "no readable config.json (AttributeError"),
+        ({"nenvs": "x"}, "the stored nenvs is 'x', not of type int"),  # TypeError tracebacks, in the checks
+        ({"lr": "0.1"}, "the stored lr is '0.1', not of type float"),
+        ({"seed": None}, "the stored seed is None"),
+        ({"hidden": 64}, "the stored hidden is 64"),
+        ({"env": 5}, "the stored env is 5, not of type str"),
+        ({"prioritized": 1}, "the stored prioritized is 1, not of type bool"),
+    ],
+)
+def test_a_resume_of_a_config_json_edited_by_hand_is_one_line_and_writes_nothing(run_folder, edit, message):
+    path = run_folder / "config.json"
+    doc = json.loads(path.read_text())
+    doc = {**doc, **edit} if "config" in edit else {**doc, "config": {**doc["config"], **edit}}
+    path.write_text(json.dumps(doc))
+    before = files_of(run_folder)
+    out = cli("--resume", str(run_folder), "--total-steps", "800")
+    assert_one_line_error(out, message)
+    assert files_of(run_folder) == before

@@ -561,7 +561,11 @@ def finish(config, run, episodes: int, recent: deque, progress: cli.ProgressLine
         "interrupted": signal_name is not None,
         "signal": signal_name,
     }
-    write_atomic(os.path.join(config.logdir, "summary.json"), json.dumps(summary, indent=2) + "\n")
+    path = os.path.join(config.logdir, "summary.json")
+    try:
+        write_atomic(path, json.dumps(summary, indent=2) + "\n")
+    except OSError as e:  # a full disk at the end: the path, and that the same run's --resume writes it
+        raise write_failed(path, e, config.save) from None
     if not config.quiet or signal_name:  # how to go on is said even under --quiet
         total = summary["seconds_total"]  # None: resumed from an older checkpoint, so this part's seconds alone
         wall = f"{summary['seconds']:.0f} s, this part" if total is None else f"{total:.0f} s"

@@ -962,3 +962,23 @@ def test_a_resume_of_a_config_json_edited_by_hand_is_one_line_and_writes_nothing
     out = cli("--resume", str(run_folder), "--total-steps", "800")
     assert_one_line_error(out, message)
     assert files_of(run_folder) == before
+
+
+def test_a_full_disk_at_the_summary_names_it_and_the_checkpoint_to_resume_from(tmp_path, monkeypatch):
+    # It said only "[Errno 28] No space left on device": no file, no way on.
+    logdir = tmp_path / "run"
+    config = a2cer.preset_config("CartPole-v1", total_steps=800, quiet=True, logdir=str(logdir))
+    real_write = runs.write_atomic
+
+    def full_at_the_summary(path, content):
+        if path.endswith("summary.json"):
+            raise OSError(28, "No space left on device")
+        real_write(path, content)
+
+    monkeypatch.setattr(runs, "write_atomic", full_at_the_summary)
+    summary = rf"cannot write {logdir / 'summary.json'} \(No space left on device\); the last good checkpoint is"
+    with pytest.raises(OSError, match=summary + r" .* at step 800: --resume goes on from it"):
+        a2cer.train(config)
+    monkeypatch.setattr(runs, "write_atomic", real_write)  # space freed
+    resumed = a2cer.train(a2cer.cli.config_from_dict(a2cer.Config, runs.stored_settings(str(logdir), {}), resume=True))
+    assert resumed["steps"] == 800 and json.loads((logdir / "summary.json").read_text())["steps"] == 800

@@ -251,6 +251,9 @@ def main(argv: list[str] | None = None) -> int:
         except a2cer.InputError as e:  # an env that cannot be made (a package missing)
             print(f"bench.py: error: {e}", file=sys.stderr)
             return 2
+        except MemoryError as e:  # --nenvs or --nsteps too large for the RAM, as in a2cer.py
+            print(f"bench.py: {e or 'out of memory'}: choose a smaller --nenvs or --nsteps", file=sys.stderr)
+            return 1
         results.append(result)
         if args.json:
             print(json.dumps(result), flush=True)

@@ -423,6 +423,11 @@ def main(argv: list[str] | None = None) -> int:
     except plots.RunDirError as e:  # a run's monitor.csv or config.json unreadable (edited by hand, a full disk)
         print(f"sweep.py: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a full disk as a run's files or summary.md are stored
+        where = f" {e.filename}" if e.filename else ""
+        print(f"sweep.py: cannot write{where} ({e.strerror or e}): the runs stored so far are kept; free space, "
+              "then the same command finishes the rest", file=sys.stderr)  # fmt: skip
+        return 1
 
 
 def sweep(args: argparse.Namespace) -> int:

@@ -982,3 +982,31 @@ def test_a_full_disk_at_the_summary_names_it_and_the_checkpoint_to_resume_from(t
     monkeypatch.setattr(runs, "write_atomic", real_write)  # space freed
     resumed = a2cer.train(a2cer.cli.config_from_dict(a2cer.Config, runs.stored_settings(str(logdir), {}), resume=True))
     assert resumed["steps"] == 800 and json.loads((logdir / "summary.json").read_text())["steps"] == 800
+
+
+def test_bench_with_too_many_steps_for_the_memory_is_one_line():
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "bench.py"), "--env", "CartPole-v1", "--nsteps", str(10**9)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr  # a MemoryError traceback
+    assert out.stderr.startswith("bench.py: Unable to allocate") and out.stderr.count("\n") == 1
+
+
+def test_a_full_disk_as_a_sweep_stores_its_summary_is_one_line_and_the_runs_kept(tmp_path, monkeypatch, capsys):
+    import sweep
+
+    real_write = runs.write_atomic
+
+    def full_at_the_summary(path, content):
+        if path.endswith("summary.md"):
+            raise OSError(28, "No space left on device", path)
+        real_write(path, content)
+
+    monkeypatch.setattr(runs, "write_atomic", full_at_the_summary)
+    out = str(tmp_path / "s")
+    args = ["--out", out, "--env", "CartPole-v1", "--setting=--buffer=0", "--seeds", "1", "--total-steps", "400"]
+    assert sweep.main(args) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"sweep.py: cannot write {out}/summary.md (No space left on device)") and err.count("\n") == 1
+    assert json.loads((tmp_path / "s" / "CartPole-v1" / "buffer_0__seed1" / "summary.json").read_text())["steps"] == 400

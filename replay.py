@@ -140,4 +140,9 @@ class ReplayBuffer:
             if stored is None or stored.shape != v.shape:
                 raise InputError(f"the checkpoint's replay buffer does not fit this run ({k})")
             v[...] = stored
-        self.pos, self.size = (int(x) for x in arrays["replay/pos_size"])
+        pos, size = (int(x) for x in arrays["replay/pos_size"])
+        if not (0 <= pos < self.capacity and 0 <= size <= self.capacity):
+            raise InputError(
+                f"the checkpoint's replay position {pos} and size {size} do not fit a buffer of {self.capacity}"
+            )
+        self.pos, self.size = pos, size

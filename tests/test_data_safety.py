@@ -1010,3 +1010,17 @@ def test_a_full_disk_as_a_sweep_stores_its_summary_is_one_line_and_the_runs_kept
     err = capsys.readouterr().err
     assert err.startswith(f"sweep.py: cannot write {out}/summary.md (No space left on device)") and err.count("\n") == 1
     assert json.loads((tmp_path / "s" / "CartPole-v1" / "buffer_0__seed1" / "summary.json").read_text())["steps"] == 400
+
+
+def test_a_resume_from_a_checkpoint_whose_replay_position_was_edited_is_one_line(tmp_path):
+    # replay/pos_size [99, 99] in a buffer of 2 was an IndexError traceback once training had started.
+    run = tmp_path / "run"
+    out = cli("--total-steps", "400", "--buffer", "2", "--sample", "1", "--logdir", str(run), "--quiet")
+    assert out.returncode == 0, out.stderr
+    with np.load(run / "model.npz") as data:
+        arrays = dict(data)
+    np.savez(run / "model.npz", **{**arrays, "replay/pos_size": np.array([99, 99])})
+    before = files_of(run)
+    out = cli("--resume", str(run), "--total-steps", "800")
+    assert_one_line_error(out, "the checkpoint's replay position 99 and size 99 do not fit a buffer of 2")
+    assert files_of(run) == before

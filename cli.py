@@ -269,18 +269,15 @@ def config_from_dict(config_cls: type, stored: dict, **overrides):
 
 
 def of_type(value, default) -> bool:
-    """Whether a stored ``value`` fits a field whose default is ``default`` (a float field takes an int; a
-    field defaulting to None takes a bool, as ``norm_obs``; a tuple one a list of ints, as JSON gives it)."""
+    """Whether a stored ``value`` fits a field whose default is ``default`` (a float field takes an int, an int
+    field a whole float; a field defaulting to None takes a bool, as ``norm_obs``; a tuple one a list of ints)."""
     if isinstance(default, tuple):
         return isinstance(value, list | tuple) and all(isinstance(x, int) and not isinstance(x, bool) for x in value)
     if default is None or isinstance(default, bool):
         return value is None and default is None or isinstance(value, bool)
-    if isinstance(default, int | float):
-        return (
-            isinstance(value, int | float)
-            and not isinstance(value, bool)
-            and (isinstance(default, float) or isinstance(value, int))
-        )
+    if isinstance(default, int | float):  # an int field takes 400.0 too: the API accepts total_steps=4e2
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        return number and (isinstance(default, float) or float(value).is_integer())
     return isinstance(value, type(default))
 
 

@@ -88,7 +88,7 @@ def missing_folders(path: str) -> list[str]:
 
 def check_save_name(config, lock_path: str) -> None:
     """InputError unless --save names a writable file that is not one of the run's own files nor a lock's name."""
-    runs.check_writable(config.save, "--save")
+    runs.check_writable(config.save, "--save", runs.temporary(config.save))  # write_atomic's name
     own = [os.path.join(config.logdir, f) for f in (*runs.OUTPUTS, *runs.DERIVED)] + [lock_path]
     if any(os.path.realpath(config.save) == os.path.realpath(p) for p in own) or config.save.endswith(".lock"):
         raise InputError(
@@ -132,12 +132,14 @@ def saves_to(logdir: str, config) -> bool:
 def check_outputs(config) -> None:
     """Refuse a folder that holds an earlier run, unless --resume (which needs its checkpoint) or --overwrite, and a
     folder where the run writes a file (found before --overwrite removes the other files, or a resume trains)."""
-    if folders := [p for p in runs.output_paths(config) if os.path.isdir(p)]:
+    derived = [os.path.join(config.logdir, f) for f in runs.DERIVED if config.overwrite]  # removed too, last
+    if folders := [p for p in [*runs.output_paths(config), *derived] if os.path.isdir(p)]:
         raise InputError(f"{folders[0]} is a folder, where the run writes a file: move it away")
     if config.resume:
         if not os.path.isfile(config.save):
-            raise InputError(f"cannot resume {config.logdir}: it has no checkpoint {config.save} (stopped before its "
-                             "first?): its command with --overwrite starts it afresh")  # fmt: skip
+            raise InputError(f"cannot resume {config.logdir}: no checkpoint {config.save} (moved away, or the run "
+                             "stopped before its first): put it back, or its command with --overwrite starts "
+                             "afresh")  # fmt: skip
         return
     existing = [p for p in runs.output_paths(config) if os.path.exists(p)]
     if set(existing) - {config.save} and not is_run_config(os.path.join(config.logdir, "config.json")):
@@ -152,8 +154,9 @@ def check_outputs(config) -> None:
         except InputError:
             checkpoint = config.save
         if not os.path.isfile(checkpoint):  # --resume would be refused
-            raise InputError(f"{config.logdir} holds a run stopped before its first checkpoint: --overwrite starts "
-                             "it afresh, or choose another --logdir")  # fmt: skip
+            raise InputError(f"{config.logdir} holds a run without its checkpoint {checkpoint} (moved away, or the run "
+                             "stopped before its first): put it back to --resume, --overwrite starts afresh, or choose "
+                             "another --logdir")  # fmt: skip
         raise InputError(
             f"{config.logdir} already holds a run: pass --resume {cli.typed_path(config.logdir)} to continue it, "
             "--overwrite to replace it, or choose another --logdir"

@@ -285,10 +285,10 @@ def legend_inches(panels: list[dict[str, list[str]]]) -> float:
     return LEGEND_FRAME_INCHES + LEGEND_INCHES_PER_CURVE * max(len(groups) for groups in panels)
 
 
-def unwritable(path: str) -> str | None:
-    """Why ``path``'s temporary file (``via_temporary``'s name, the longest a write uses) cannot be made (its folder
-    missing, read-only or full, the name too long), or None if it can; the probe is removed at once."""
-    probe = f"{os.path.abspath(path)}.tmp{os.getpid()}{os.path.splitext(path)[1]}"
+def unwritable(path: str, probe: str | None = None) -> str | None:
+    """Why the temporary file written before ``path`` (``probe``; by default ``via_temporary``'s name) cannot be made
+    (its folder missing, read-only or full, the name too long), or None if it can; the probe is removed at once."""
+    probe = probe or f"{os.path.abspath(path)}.tmp{os.getpid()}{os.path.splitext(path)[1]}"
     try:
         os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))  # never opens a file already there
         os.remove(probe)

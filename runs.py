@@ -45,10 +45,15 @@ PROGRESS_FIELDS = (
 ).split()
 
 
+def temporary(path: str) -> str:
+    """The temporary name ``write_atomic`` writes ``path`` through (``remove_stale_temporaries`` knows it)."""
+    return f"{path}.tmp{os.getpid()}"
+
+
 def write_atomic(path: str, content: str | bytes | Callable[[BinaryIO], None]) -> None:
     """Write ``content`` to a temporary file beside ``path``, then rename it over ``path``. ``content`` may be a
     function that writes the open (binary) file: a checkpoint is streamed to the disk, not made in memory first."""
-    tmp = f"{path}.tmp{os.getpid()}"
+    tmp = temporary(path)
     try:
         with open(tmp, "w" if isinstance(content, str) else "wb") as f:
             if callable(content):
@@ -315,11 +320,12 @@ def remove_stale_temporaries(config) -> None:
                     os.remove(tmp)
 
 
-def check_writable(path: str, flag: str) -> None:
-    """InputError unless a file can be created beside ``path`` (its folder exists and takes a file)."""
+def check_writable(path: str, flag: str, probe: str | None = None) -> None:
+    """InputError unless a file can be created beside ``path`` (its folder exists and takes a file) under the
+    temporary name it is written through (``probe``; by default ``plots.via_temporary``'s)."""
     if os.path.isdir(path):
         raise InputError(f"{flag} {path} is a folder: name a file")
-    if (why := plots.unwritable(path)) is not None:
+    if (why := plots.unwritable(path, probe)) is not None:
         raise InputError(f"{flag} {path}: cannot write to {os.path.dirname(os.path.abspath(path))} ({why})")
 
 

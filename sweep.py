@@ -237,6 +237,9 @@ def bad_job(jobs: list[Job]) -> str | None:
     for job in jobs:
         if folders[job.run_dir] > 1:
             return f"two runs of the sweep would share {job.run_dir}: give each seed and setting once"
+        for path in (os.path.dirname(job.run_dir), job.run_dir):  # OUT/<env>, OUT/<env>/<setting>__seed<S>
+            if os.path.lexists(path) and not os.path.isdir(path):
+                return f"{path} is a file where the sweep makes a folder: move it away or give another --out"
         given = job.flags[: -len(sweep_flags(job.env, job.seed, 0))]  # the setting's and --flags'
         try:
             args = cli.parse(a2cer.Config, job.flags)[0]
@@ -394,6 +397,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--out {args.out}: {existing} is not a folder: choose another --out")
     if not args.summary and not os.access(existing, os.W_OK | os.X_OK):  # a look at a sweep only reads it
         parser.error(f"--out {args.out}: cannot write to {existing}")
+    if os.path.isdir(summary := os.path.join(args.out, "summary.md")):  # found once every run had trained
+        parser.error(f"{summary} is a folder, where the sweep writes its summary: move it away")
     for text in [*(args.setting or []), args.flags]:
         try:
             shlex.split(text)
@@ -425,8 +430,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as e:  # a full disk as a run's files or summary.md are stored
         where = f" {e.filename}" if e.filename else ""
-        print(f"sweep.py: cannot write{where} ({e.strerror or e}): the runs stored so far are kept; free space, "
-              "then the same command finishes the rest", file=sys.stderr)  # fmt: skip
+        print(f"sweep.py: cannot write{where} ({e.strerror or e}): the runs stored so far are kept; once it can "
+              "write, the same command finishes the rest", file=sys.stderr)  # fmt: skip
         return 1
 
 

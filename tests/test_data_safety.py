@@ -316,16 +316,23 @@ def test_save_as_a_folder_or_a_file_of_the_run_is_refused_and_overwrite_removes_
     assert files_of(run_folder) == before
 
 
-@pytest.mark.parametrize("flags", [["--overwrite"], ["--resume", "RUN", "--total-steps", "800"]])
-def test_a_folder_where_the_run_writes_a_file_is_refused_before_anything_is_removed_or_trained(run_folder, flags):
-    (run_folder / "summary.json").unlink()
-    (run_folder / "summary.json").mkdir()  # --overwrite removed the other files, then failed; a resume trained first
-    files = lambda: {p: (run_folder / p).read_bytes() for p in os.listdir(run_folder) if p != "summary.json"}  # noqa: E731
+@pytest.mark.parametrize(
+    "flags, name",
+    [
+        (["--overwrite"], "summary.json"),  # --overwrite removed the other files, then failed
+        (["--resume", "RUN", "--total-steps", "800"], "summary.json"),  # a resume trained first
+        (["--overwrite"], "curves.png"),  # plots.py's figure, which --overwrite removes last (a resume leaves it)
+    ],
+)
+def test_a_folder_where_the_run_writes_a_file_is_refused_before_anything_is_removed_or_trained(run_folder, flags, name):
+    (run_folder / name).unlink(missing_ok=True)
+    (run_folder / name).mkdir()
+    files = lambda: {p: (run_folder / p).read_bytes() for p in os.listdir(run_folder) if p != name}  # noqa: E731
     before = files()
     flags = [str(run_folder) if f == "RUN" else f for f in flags]
     out = cli("--total-steps", "400", "--logdir", str(run_folder), *flags)
-    assert_one_line_error(out, f"{run_folder / 'summary.json'} is a folder, where the run writes a file")
-    assert files() == before and (run_folder / "summary.json").is_dir() and "step" not in out.stdout
+    assert_one_line_error(out, f"{run_folder / name} is a folder, where the run writes a file")
+    assert files() == before and (run_folder / name).is_dir() and "step" not in out.stdout
 
 
 def test_save_into_the_folder_of_another_run_is_refused(run_folder, tmp_path):
@@ -935,9 +942,10 @@ def test_a_run_stopped_before_its_first_checkpoint_is_not_sent_to_resume(run_fol
     (run_folder / "model.npz").unlink()
     before = files_of(run_folder)
     out = cli("--total-steps", "400", "--logdir", str(run_folder))
-    assert_one_line_error(out, "holds a run stopped before its first checkpoint: --overwrite starts it afresh")
+    assert_one_line_error(out, "holds a run without its checkpoint")
+    assert "put it back to --resume, --overwrite starts afresh" in out.stderr
     out = cli("--resume", str(run_folder))
-    assert_one_line_error(out, "(stopped before its first?): its command with --overwrite starts it afresh")
+    assert_one_line_error(out, "(moved away, or the run stopped before its first): put it back, or its command with")
     assert files_of(run_folder) == before
 
 
@@ -1024,3 +1032,29 @@ def test_a_resume_from_a_checkpoint_whose_replay_position_was_edited_is_one_line
     out = cli("--resume", str(run), "--total-steps", "800")
     assert_one_line_error(out, "the checkpoint's replay position 99 and size 99 do not fit a buffer of 2")
     assert files_of(run) == before
+
+
+def test_a_run_made_with_a_whole_float_for_an_int_setting_resumes(tmp_path):
+    # The API takes total_steps=4e2; the stored 400.0 is not "edited by hand" (2.5 threads would be).
+    logdir = tmp_path / "run"
+    a2cer.train(a2cer.preset_config("CartPole-v1", total_steps=400.0, quiet=True, logdir=str(logdir)))
+    out = cli("--resume", str(logdir), "--total-steps", "800", "--quiet")
+    assert out.returncode == 0, out.stderr
+    doc = json.loads((logdir / "config.json").read_text())
+    (logdir / "config.json").write_text(json.dumps({**doc, "config": {**doc["config"], "nenvs": 2.5}}))
+    assert_one_line_error(
+        cli("--resume", str(logdir), "--total-steps", "1200"), "the stored nenvs is 2.5, not of type int"
+    )
+
+
+@pytest.mark.parametrize("where", ["CartPole-v1", "summary.md"])
+def test_a_sweep_refuses_a_file_where_it_makes_a_folder_and_a_folder_where_it_writes_its_summary(tmp_path, where):
+    # They were OSErrors said as a full disk, exit 1; summary.md's once every run had trained.
+    out = tmp_path / "s"
+    out.mkdir()
+    (out / where).touch() if where == "CartPole-v1" else (out / where).mkdir()
+    args = ["--out", str(out), "--env", "CartPole-v1", "--setting=--buffer=0", "--seeds", "1", "--total-steps", "400"]
+    done = subprocess.run([sys.executable, os.path.join(ROOT, "sweep.py"), *args], capture_output=True, text=True)
+    message = "is a file where the sweep makes a folder" if where == "CartPole-v1" else "where the sweep writes its"
+    assert done.returncode == 2 and message in done.stderr and done.stderr.count("\n") == 1, done.stderr
+    assert os.listdir(out) == [where] and "runs to do" not in done.stdout

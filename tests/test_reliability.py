@@ -128,7 +128,7 @@ def test_resume_errors(finished_run, tmp_path):
     cfg = json.loads((run / "config.json").read_text())
     cfg["config"].update(logdir=str(run), save=str(run / "model.npz"))
     (run / "config.json").write_text(json.dumps(cfg))
-    assert_one_line_error(cli("--resume", str(run)), "has no checkpoint")
+    assert_one_line_error(cli("--resume", str(run)), ": no checkpoint")
 
 
 def test_overwrite_replaces_a_run(finished_run, tmp_path):

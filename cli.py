@@ -368,7 +368,8 @@ def print_start(config, preset_flags: str, replay: ReplayBuffer | None, step: in
     print(f"A2CER on {config.env}: {config.nenvs} threads x {config.nsteps} steps, buffer {config.buffer}, "
           f"sample {config.sample}{target}; outputs in {config.logdir}")  # fmt: skip
     if preset_flags:
-        print(f"preset for {config.env} (--preset {config.preset}): {preset_flags} (a flag you give wins)")
+        wins = "kept by the resume" if config.resume else "a flag you give wins"  # a resume changes no setting
+        print(f"preset for {config.env} (--preset {config.preset}): {preset_flags} ({wins})")
     elif config.preset == "env" and config.env not in PRESETS:
         print(f"no preset for {config.env}: the defaults of --help (presets: {', '.join(PRESETS)})")
     per_update = config.nenvs * config.nsteps

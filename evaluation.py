@@ -28,7 +28,8 @@ def report(path: str, episodes: int, gif: str | None, load_policy) -> None:
     print(f"{path}: mean return {returns.mean():.2f} +/- {returns.std():.2f} over {n} (most likely action)")
     if gif:
         config, envs, model = load_policy(1)
-        print(f"wrote {gif} ({record_gif(envs, model, config.fire_reset, gif, config.seed)} frames)")
+        steps = record_gif(envs, model, config.fire_reset, gif, config.seed)
+        print(f"wrote {gif}: one episode of {steps} steps")
 
 
 def evaluate(envs: Envs, model: nets.ActorCritic, episodes: int) -> np.ndarray:
@@ -65,7 +66,7 @@ def record_gif(
 
     ``envs`` provides the frozen normalisation statistics (and is closed); the episode runs in a fresh
     ``render_mode="rgb_array"`` env with training's preprocessing. Frames are drawn with matplotlib's
-    Pillow writer into a temporary file, renamed to ``gif``. -> the number of frames written.
+    Pillow writer into a temporary file, renamed to ``gif`` (Pillow merges repeated frames). -> the episode's steps.
     """
     import gymnasium as gym
     import matplotlib
@@ -101,7 +102,7 @@ def record_gif(
         raise InputError(f"cannot render {envs.env_id} ({type(e).__name__}: {e}){gl}") from None
     finally:
         envs.close()
-    frames = frames[::every]
+    steps, frames = len(frames) - 1, frames[::every]
     height, width = frames[0].shape[:2]
     fig = plt.figure(figsize=(width / 200, height / 200), dpi=100)
     ax = fig.add_axes((0, 0, 1, 1))
@@ -115,4 +116,4 @@ def record_gif(
                 writer.grab_frame()
     finally:
         plt.close(fig)
-    return len(frames)
+    return steps

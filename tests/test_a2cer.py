@@ -829,8 +829,11 @@ def test_eval_records_an_animated_gif(tmp_path):
     assert out.returncode == 0, out.stderr
     assert f"wrote {gif}" in out.stdout
     assert gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")
-    frames = int(out.stdout.split("(")[-1].split()[0])
-    assert frames > 3
+    steps = int(out.stdout.split("one episode of ")[-1].split()[0])  # CartPole: the return of that episode
+    from PIL import Image
+
+    with Image.open(gif) as image:  # every 2nd frame drawn, repeated ones merged by Pillow
+        assert steps > 3 and 1 < image.n_frames <= steps // 2 + 1
     assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
     no_eval = run_cli("--load", summary["model"], "--record", str(gif))
     assert no_eval.returncode == 2 and "--record goes with --eval" in no_eval.stderr

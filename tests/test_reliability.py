@@ -354,6 +354,7 @@ def test_interrupt_then_resume(tmp_path, how):
     resumed = cli("--resume", str(logdir))
     assert resumed.returncode == 0, resumed.stderr
     assert f"resuming {logdir} at step {ckpt_step:,}" in resumed.stdout
+    assert "(kept by the resume)" in resumed.stdout and "a flag you give wins" not in resumed.stdout  # the preset
     summary = json.loads((logdir / "summary.json").read_text())
     assert summary["steps"] == TOTAL
     # the wall time counts the first part to its checkpoint and the resumed part (not the time in between)

@@ -113,12 +113,13 @@ def check_save_owner(config, outside: bool) -> None:
 
 
 def writes_to(checkpoint: str, logdir: str) -> bool:
-    """Whether ``checkpoint`` is the checkpoint of the run in ``logdir`` (by the folder its config names)."""
+    """Whether ``checkpoint`` is the checkpoint of the run in ``logdir``: the folder its config names is ``logdir``,
+    or is gone (the folder moved; a copy's original is still there, and ``load_checkpoint`` compares the settings)."""
     try:
         owner = runs.checkpoint_owner(runs.read_checkpoint_config(checkpoint))
     except (InputError, KeyError, TypeError):
         return False
-    return os.path.realpath(owner) == os.path.realpath(logdir)
+    return os.path.realpath(owner) == os.path.realpath(logdir) or not os.path.isdir(owner)
 
 
 def saves_to(logdir: str, config) -> bool:

@@ -383,6 +383,8 @@ def stored_settings(logdir: str, overrides: dict) -> dict:
         save = os.path.normpath(os.path.join(base, stored.get("save") or os.path.join(first, "model.npz")))
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:  # AttributeError: "config": null
         raise InputError(f"cannot resume {logdir}: no readable config.json ({type(e).__name__}: {e})") from None
+    if missing := [k for k in ("env", "seed", "nenvs", "nsteps") if k not in stored]:  # every version wrote them
+        raise InputError(f"cannot resume {logdir}: its config.json has no {', '.join(missing)} (edited by hand?)")
     inside = os.path.relpath(save, first)
     save = os.path.join(logdir, inside) if not inside.startswith("..") else save  # the folder's own moves with it
 

@@ -932,6 +932,10 @@ def test_a_run_made_where_anothers_checkpoint_lies_leaves_that_run_resumable(tmp
     assert {k: v for k, v in files_of(tmp_path / "shared").items() if k != "ck.npz"} == before
     out = cli("--total-steps", "400", "--logdir", str(tmp_path / "c"), "--save", str(tmp_path / "shared" / "c.npz"))
     assert_one_line_error(out, "is in the folder of another run")
+    shutil.move(tmp_path / "a", tmp_path / "moved")  # the folder moved: its run still goes on
+    out = cli("--resume", str(tmp_path / "moved"), "--total-steps", "1200", "--quiet")
+    assert out.returncode == 0, out.stderr
+    assert json.loads((tmp_path / "moved" / "summary.json").read_text())["steps"] == 1200
 
 
 def test_a_run_stopped_before_its_first_checkpoint_is_not_sent_to_resume(run_folder):
@@ -953,6 +957,10 @@ def test_a_run_stopped_before_its_first_checkpoint_is_not_sent_to_resume(run_fol
     "edit, message",
     [
         ({"config": None}, "no readable config.json (AttributeError"),
+        (
+            {"config": {}},
+            "its config.json has no env, seed, nenvs, nsteps (edited by hand?)",
+        ),  # "model.npz is another run's"
         ({"nenvs": "x"}, "the stored nenvs is 'x', not of type int"),  # TypeError tracebacks, in the checks
         ({"lr": "0.1"}, "the stored lr is '0.1', not of type float"),
         ({"seed": None}, "the stored seed is None"),

@@ -420,10 +420,12 @@ class Envs:
                 continue
             if f"{name}/mean" not in arrays:
                 raise InputError(f"the checkpoint has no {name} statistics: it was trained without that normalisation")
-            if arrays[f"{name}/mean"].shape != rms.mean.shape:
-                raise InputError(
-                    f"the checkpoint's {name} has shape {arrays[f'{name}/mean'].shape}, not {rms.mean.shape}"
-                )
+            shapes = [
+                arrays[f"{name}/{k}"].shape if f"{name}/{k}" in arrays else None for k in ("mean", "var", "count")
+            ]
+            if shapes != [rms.mean.shape, rms.mean.shape, ()]:  # edited by hand: one line, not a TypeError at float()
+                want = f"{rms.mean.shape} twice and a number"
+                raise InputError(f"the checkpoint's {name} (mean, var, count) has shapes {shapes}, not {want}")
             rms.mean, rms.var = arrays[f"{name}/mean"].copy(), arrays[f"{name}/var"].copy()
             rms.count = float(arrays[f"{name}/count"])
 

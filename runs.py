@@ -9,9 +9,8 @@ One run writes four files into its ``--logdir`` (and the checkpoint, ``model.npz
     summary.json   written at the end: steps, episodes, the final running mean, the threshold (``solved_threshold``)
                    and the first step at it, seconds of this part (by phase) and of all parts
 
-Every file is written so that a crash or a kill at any moment leaves a readable folder: whole files
-are written to a temporary name and renamed (``write_atomic``), CSV rows are flushed as they are
-written, and on ``--resume`` the rows after the checkpoint's step are dropped before new ones follow.
+A crash or a kill at any moment leaves a readable folder: whole files go through a temporary name and a rename
+(``write_atomic``), CSV rows are flushed as written, and ``--resume`` drops the rows after its checkpoint's step.
 """
 
 from __future__ import annotations
@@ -533,6 +532,8 @@ def load_checkpoint(
             fits = False
         if not fits:
             raise InputError(f"cannot resume {config.logdir}: {path} has no readable RNG state and step counters")
+        if "seconds" in extra and (extra["seconds"].shape, extra["seconds"].dtype.kind in "fiu") != ((), True):
+            raise InputError(f"cannot resume {config.logdir}: {path} holds wall seconds that are not a number")
     envs.load_state_dict(extra)
     return extra
 

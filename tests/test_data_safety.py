@@ -1066,3 +1066,23 @@ def test_a_sweep_refuses_a_file_where_it_makes_a_folder_and_a_folder_where_it_wr
     message = "is a file where the sweep makes a folder" if where == "CartPole-v1" else "where the sweep writes its"
     assert done.returncode == 2 and message in done.stderr and done.stderr.count("\n") == 1, done.stderr
     assert os.listdir(out) == [where] and "runs to do" not in done.stdout
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        ({"obs_rms/count": np.array([1.0, 2.0])}, "the checkpoint's obs_rms (mean, var, count) has shapes"),
+        ({"obs_rms/var": np.ones(3)}, "has shapes [(4,), (3,), ()], not (4,) twice and a number"),
+        ({"seconds": np.array("x")}, "holds wall seconds that are not a number"),  # a ValueError at float()
+    ],
+)
+def test_a_resume_from_a_checkpoint_whose_statistics_or_seconds_were_edited_is_one_line(tmp_path, edit, message):
+    run = tmp_path / "run"
+    out = cli("--total-steps", "400", "--norm-obs", "--logdir", str(run), "--quiet")
+    assert out.returncode == 0, out.stderr
+    with np.load(run / "model.npz") as data:
+        arrays = dict(data)
+    np.savez(run / "model.npz", **{**arrays, **edit})
+    before = files_of(run)
+    assert_one_line_error(cli("--resume", str(run), "--total-steps", "800"), message)
+    assert files_of(run) == before

@@ -295,7 +295,7 @@ def learn(model: nets.ActorCritic, opt: nets.RMSProp, envs: Envs, batch: Traject
     """The gradients of Algorithm 1 over the minibatch's valid steps (autoreset steps left out; none at all: no
     update, NaN statistics), with the targets of ``targets``, and one RMSProp step with clipping. A shared trunk's
     A2C batch (the latest trajectory alone) takes collect's ``passes`` as the loss's forward pass (the same numbers:
-    same parameters, same states), unless an autoreset step was left out: then a fresh pass, as the recorded runs.
+    same parameters, same states), unless an autoreset step was left out: then a fresh pass, as the recorded runs did.
     """
     obs, valid = envs.normalize_obs(batch.obs), batch.valid  # (N, M, T + 1, *obs_shape), (N, M, T)
     if not valid.any():  # --nsteps 1, every thread on an autoreset step: nothing to learn from, no update

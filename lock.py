@@ -104,30 +104,40 @@ def check_save_owner(config, outside: bool) -> None:
         if not (config.resume and writes_to(config.save, config.logdir)):  # a run made there since: this one goes on
             raise InputError(f"--save {config.save} is in the folder of another run: choose a file outside it")
     if os.path.isfile(config.save) and not config.resume:  # a resume compares the settings (load_checkpoint)
-        with contextlib.suppress(InputError):  # not a checkpoint: --overwrite may replace it
-            owner = runs.checkpoint_owner(runs.read_checkpoint_config(config.save))
+        owner = checkpoint_folder(config.save)  # None: not a checkpoint, --overwrite may replace it
     # In the run's folder a checkpoint is its own, wherever the folder has moved, but for another run's --save
     if owner and os.path.realpath(owner) != os.path.realpath(config.logdir) and (outside or saves_to(owner, config)):
         other = "--save" if outside else "--logdir"  # inside: the folder's default checkpoint, most likely
         raise InputError(f"--save {config.save} is the checkpoint of the run in {owner}: choose another {other}")
 
 
+def checkpoint_folder(path: str) -> str | None:
+    """The run folder that wrote the checkpoint at ``path`` (by its stored config), or None: not an A2CER one."""
+    try:
+        return runs.checkpoint_owner(runs.read_checkpoint_config(path))
+    except (InputError, KeyError, TypeError):  # KeyError, TypeError: a stored config without a logdir
+        return None
+
+
 def writes_to(checkpoint: str, logdir: str) -> bool:
     """Whether ``checkpoint`` is the checkpoint of the run in ``logdir``: the folder its config names is ``logdir``,
     or is gone (the folder moved; a copy's original is still there, and ``load_checkpoint`` compares the settings)."""
+    owner = checkpoint_folder(checkpoint)
+    return owner is not None and (os.path.realpath(owner) == os.path.realpath(logdir) or not os.path.isdir(owner))
+
+
+def stored_checkpoint(logdir: str) -> str | None:
+    """The checkpoint of the run in ``logdir`` as its config.json names it, or None (no run's config.json there)."""
     try:
-        owner = runs.checkpoint_owner(runs.read_checkpoint_config(checkpoint))
-    except (InputError, KeyError, TypeError):
-        return False
-    return os.path.realpath(owner) == os.path.realpath(logdir) or not os.path.isdir(owner)
+        return runs.stored_settings(logdir, {})["save"]
+    except InputError:
+        return None
 
 
 def saves_to(logdir: str, config) -> bool:
     """Whether the run in ``logdir`` (if one is there) writes its checkpoint to ``config.save``."""
-    try:
-        return os.path.realpath(runs.stored_settings(logdir, {})["save"]) == os.path.realpath(config.save)
-    except InputError:
-        return False
+    checkpoint = stored_checkpoint(logdir)
+    return checkpoint is not None and os.path.realpath(checkpoint) == os.path.realpath(config.save)
 
 
 def check_outputs(config) -> None:
@@ -150,10 +160,7 @@ def check_outputs(config) -> None:
     if existing == [config.save] and not config.overwrite:  # an empty folder, but a file where the checkpoint goes
         raise InputError(f"--save {config.save} exists already: --overwrite replaces it, or choose another --save")
     if existing and not config.overwrite:
-        try:
-            checkpoint = runs.stored_settings(config.logdir, {})["save"]  # the run's, whatever this --save is
-        except InputError:
-            checkpoint = config.save
+        checkpoint = stored_checkpoint(config.logdir) or config.save  # the run's, whatever this --save is
         if not os.path.isfile(checkpoint):  # --resume would be refused
             raise InputError(f"{config.logdir} holds a run without its checkpoint {checkpoint} (moved away, or the run "
                              "stopped before its first): put it back to --resume, --overwrite starts afresh, or choose "

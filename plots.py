@@ -108,10 +108,10 @@ def read_config(run_dir: str) -> dict:
             config = json.load(f)["config"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise RunDirError(f"{run_dir}: cannot read config.json ({type(e).__name__}: {e})") from None
-    missing = [k for k in ("env", "seed", "buffer", "sample") if k not in config] if isinstance(config, dict) else []
-    if missing or not isinstance(config, dict):
-        what = f"has no {', '.join(missing)}" if missing else "has no config block"
-        raise RunDirError(f"{run_dir}: config.json {what}: not a run's, or edited by hand")
+    if not isinstance(config, dict):
+        raise RunDirError(f"{run_dir}: config.json has no config block: not a run's, or edited by hand")
+    if missing := [k for k in ("env", "seed", "buffer", "sample") if k not in config]:
+        raise RunDirError(f"{run_dir}: config.json has no {', '.join(missing)}: not a run's, or edited by hand")
     return config
 
 

@@ -25,6 +25,31 @@ import plots
 import runs
 
 
+def full_disk_at(monkeypatch, name):
+    """``runs.write_atomic`` finding no space for a file whose path ends in ``name``, the others written. -> the
+    real one (to put back: space freed)."""
+    real = runs.write_atomic
+
+    def write(path, content):
+        if path.endswith(name):
+            raise OSError(28, "No space left on device", path)
+        real(path, content)
+
+    monkeypatch.setattr(runs, "write_atomic", write)
+    return real
+
+
+def resume_refused_with_an_edited_checkpoint(run, edited, message):
+    """Write ``run``'s model.npz again as ``edited(its arrays)`` (by hand, as it were); its --resume is then one
+    line with ``message``, and nothing in the folder changes."""
+    with np.load(run / "model.npz") as data:
+        arrays = edited(dict(data))
+    np.savez(run / "model.npz", **arrays)
+    before = files_of(run)
+    assert_one_line_error(cli("--resume", str(run), "--total-steps", "800"), message)
+    assert files_of(run) == before
+
+
 def files_of(folder):
     return {p: (folder / p).read_bytes() for p in sorted(os.listdir(folder))}
 
@@ -684,14 +709,8 @@ def test_another_runs_checkpoint_is_known_from_any_working_folder(tmp_path):
 
 def test_a_resume_that_cannot_rewrite_its_logs_keeps_config_json(run_folder, monkeypatch):
     config = a2cer.cli.config_from_dict(a2cer.Config, runs.stored_settings(str(run_folder), {}), resume=True)
-    before, real = files_of(run_folder), runs.write_atomic
-
-    def full_at_the_monitor(path, text):
-        if path.endswith("monitor.csv"):
-            raise OSError(28, "No space left on device")
-        real(path, text)
-
-    monkeypatch.setattr(runs, "write_atomic", full_at_the_monitor)
+    before = files_of(run_folder)
+    full_disk_at(monkeypatch, "monitor.csv")
     with pytest.raises(OSError, match=r"monitor.csv \(No space left on device\); the last good checkpoint is .* 400"):
         runs.RunLog(config, {}, resume_step=400)
     assert files_of(run_folder) == before  # config.json gained no phantom part
@@ -855,14 +874,10 @@ def test_plots_says_in_one_line_what_it_cannot_read_or_write(run_folder, tmp_pat
 @pytest.mark.parametrize("broken", ["rng", "counters"])
 def test_a_resume_from_a_checkpoint_without_its_rng_or_counters_is_one_line(run_folder, broken):
     # Its CRCs fine, an rng that is not JSON (or no counters) was a JSONDecodeError (KeyError) traceback.
-    with np.load(run_folder / "model.npz") as data:
-        arrays = dict(data)
-    arrays = {**arrays, "rng": np.array("{")} if broken == "rng" else {k: arrays[k] for k in arrays if k != broken}
-    np.savez(run_folder / "model.npz", **arrays)
-    before = files_of(run_folder)
-    out = cli("--resume", str(run_folder), "--total-steps", "800")
-    assert_one_line_error(out, "has no readable RNG state and step counters")
-    assert files_of(run_folder) == before
+    def edited(arrays):
+        return {**arrays, "rng": np.array("{")} if broken == "rng" else {k: arrays[k] for k in arrays if k != broken}
+
+    resume_refused_with_an_edited_checkpoint(run_folder, edited, "has no readable RNG state and step counters")
 
 
 def test_of_two_runs_racing_for_one_checkpoint_one_sees_the_other(tmp_path, monkeypatch):
@@ -984,14 +999,7 @@ def test_a_full_disk_at_the_summary_names_it_and_the_checkpoint_to_resume_from(t
     # It said only "[Errno 28] No space left on device": no file, no way on.
     logdir = tmp_path / "run"
     config = a2cer.preset_config("CartPole-v1", total_steps=800, quiet=True, logdir=str(logdir))
-    real_write = runs.write_atomic
-
-    def full_at_the_summary(path, content):
-        if path.endswith("summary.json"):
-            raise OSError(28, "No space left on device")
-        real_write(path, content)
-
-    monkeypatch.setattr(runs, "write_atomic", full_at_the_summary)
+    real_write = full_disk_at(monkeypatch, "summary.json")
     summary = rf"cannot write {logdir / 'summary.json'} \(No space left on device\); the last good checkpoint is"
     with pytest.raises(OSError, match=summary + r" .* at step 800: --resume goes on from it"):
         a2cer.train(config)
@@ -1012,14 +1020,7 @@ def test_bench_with_too_many_steps_for_the_memory_is_one_line():
 def test_a_full_disk_as_a_sweep_stores_its_summary_is_one_line_and_the_runs_kept(tmp_path, monkeypatch, capsys):
     import sweep
 
-    real_write = runs.write_atomic
-
-    def full_at_the_summary(path, content):
-        if path.endswith("summary.md"):
-            raise OSError(28, "No space left on device", path)
-        real_write(path, content)
-
-    monkeypatch.setattr(runs, "write_atomic", full_at_the_summary)
+    full_disk_at(monkeypatch, "summary.md")
     out = str(tmp_path / "s")
     args = ["--out", out, "--env", "CartPole-v1", "--setting=--buffer=0", "--seeds", "1", "--total-steps", "400"]
     assert sweep.main(args) == 1
@@ -1033,13 +1034,10 @@ def test_a_resume_from_a_checkpoint_whose_replay_position_was_edited_is_one_line
     run = tmp_path / "run"
     out = cli("--total-steps", "400", "--buffer", "2", "--sample", "1", "--logdir", str(run), "--quiet")
     assert out.returncode == 0, out.stderr
-    with np.load(run / "model.npz") as data:
-        arrays = dict(data)
-    np.savez(run / "model.npz", **{**arrays, "replay/pos_size": np.array([99, 99])})
-    before = files_of(run)
-    out = cli("--resume", str(run), "--total-steps", "800")
-    assert_one_line_error(out, "the checkpoint's replay position 99 and size 99 do not fit a buffer of 2")
-    assert files_of(run) == before
+    message = "the checkpoint's replay position 99 and size 99 do not fit a buffer of 2"
+    resume_refused_with_an_edited_checkpoint(
+        run, lambda arrays: {**arrays, "replay/pos_size": np.array([99, 99])}, message
+    )
 
 
 def test_a_run_made_with_a_whole_float_for_an_int_setting_resumes(tmp_path):
@@ -1080,9 +1078,4 @@ def test_a_resume_from_a_checkpoint_whose_statistics_or_seconds_were_edited_is_o
     run = tmp_path / "run"
     out = cli("--total-steps", "400", "--norm-obs", "--logdir", str(run), "--quiet")
     assert out.returncode == 0, out.stderr
-    with np.load(run / "model.npz") as data:
-        arrays = dict(data)
-    np.savez(run / "model.npz", **{**arrays, **edit})
-    before = files_of(run)
-    assert_one_line_error(cli("--resume", str(run), "--total-steps", "800"), message)
-    assert files_of(run) == before
+    resume_refused_with_an_edited_checkpoint(run, lambda arrays: {**arrays, **edit}, message)
